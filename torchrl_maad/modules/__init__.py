@@ -1,0 +1,3 @@
+from torchrl_maad.modules.normalizer import RunningObservationNorm
+
+__all__ = ["RunningObservationNorm"]
