@@ -1,0 +1,230 @@
+"""MAAD's regulariser: KL between the inverse dynamics model and the policy on expert transitions."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
+from tensordict.utils import NestedKey
+from torch import distributions as D
+from torchrl.modules import TanhNormal
+from torchrl.objectives import LossModule
+
+from torchrl_maad.modules.inverse_dynamics import InverseDynamicsModel
+
+_ESTIMATORS = ("auto", "analytic", "mc")
+_DIRECTIONS = ("forward", "reverse")
+_WEIGHTS = ("none", "policy_variance")
+
+
+def _is_diagonal_gaussian(dist: D.Distribution) -> bool:
+    return isinstance(dist, D.Independent) and type(dist.base_dist) is D.Normal
+
+
+def _policy_std(dist: D.Distribution) -> torch.Tensor:
+    if isinstance(dist, TanhNormal):
+        return dist.scale
+    if _is_diagonal_gaussian(dist):
+        return dist.base_dist.scale
+    raise TypeError(
+        f"weight='policy_variance' needs a Gaussian or TanhNormal policy, got {type(dist).__name__}."
+    )
+
+
+class KLToInverseModelLoss(LossModule):
+    """``loss_kl_idm = coef * w * E_{(s,s') ~ expert} KL(p_idm(. | s, s') || pi(. | s))`` (paper eq. 6-7).
+
+    The inverse dynamics model (IDM) is a frozen teacher: it is kept out of :meth:`parameters`
+    and evaluated under ``torch.no_grad()``, so no gradient ever reaches it, while both the mean
+    and the scale of the policy get gradients. The expert batch only needs ``s`` and ``s'``: the
+    loss copies those two entries into a fresh TensorDict at the networks' own ``in_keys``, so an
+    expert action that happens to sit in the batch can never be read.
+
+    How the KL is computed:
+
+    - ``estimator="analytic"``: closed form, when the IDM has one component (``K == 1``) and the
+      policy is a diagonal Gaussian (:class:`~torchrl.modules.IndependentNormal`).
+    - ``estimator="mc"``: an unbiased Monte-Carlo estimate with ``num_samples`` draws. Forward KL
+      samples ``a ~ p_idm`` (no reparameterisation needed); reverse KL samples ``a ~ pi`` with
+      ``rsample``. Required for mixtures (``K > 1``) or a :class:`~torchrl.modules.TanhNormal`
+      policy, whose support is bounded: IDM samples are then clamped into it (``clamp_eps`` from
+      the bounds), which makes that case a slightly biased estimate of a KL that is otherwise
+      infinite.
+    - ``estimator="auto"`` (default) picks the closed form whenever it exists.
+
+    ``direction="forward"`` is the paper's choice (mode covering, fast early in training);
+    ``"reverse"`` is KL(pi || p_idm), discussed in §4.2.
+
+    ``weight="policy_variance"`` multiplies the KL by ``w = mean(2 * sigma_pi^2)``, detached, as the
+    released code did (it turns the Gaussian KL's mean term into a plain squared error, like BC).
+    The default ``weight="none"`` (``w = 1``) is the paper's plain KL. The released code's
+    ``coef`` in {1, 10} was tuned *with* that weight; with ``weight="none"`` and a small policy
+    std the plain KL is orders of magnitude larger, so a recipe reproducing the released results
+    sets ``weight="policy_variance"`` (our recipes document their choice).
+
+    Args:
+        actor_network (ProbabilisticTensorDictSequential): the policy, e.g. a
+            :class:`~torchrl.modules.ProbabilisticActor`, reading a single observation key.
+        inverse_model (InverseDynamicsModel): the IDM p(a | s, s').
+
+    Keyword Args:
+        coef (float): ``lambda_reg``. Defaults to ``1.0``.
+        direction (str): ``"forward"`` or ``"reverse"``. Defaults to ``"forward"``.
+        estimator (str): ``"auto"``, ``"analytic"`` or ``"mc"``. Defaults to ``"auto"``.
+        num_samples (int): Monte-Carlo samples per transition. Defaults to ``1`` (the released
+            code's). More samples lower the variance, not the bias (there is none).
+        weight (str): ``"none"`` or ``"policy_variance"``. Defaults to ``"none"``.
+        clamp_eps (float): margin inside a bounded policy's support for clamped samples.
+            Defaults to ``1e-4``.
+        reduction (str): ``"mean"``, ``"sum"`` or ``"none"`` over transitions. Defaults to ``"mean"``.
+
+    Outputs: ``loss_kl_idm`` (differentiable) and, detached, ``kl_idm`` (the mean KL estimate,
+    without ``coef`` and ``w``) and ``kl_idm_weight`` (``w``). Summing every ``loss_*`` entry of this
+    loss and of :class:`~torchrl.objectives.ClipPPOLoss` gives MAAD's policy objective.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+        >>> from torchrl.modules import IndependentNormal, ProbabilisticActor
+        >>> from torchrl_maad.modules import InverseDynamicsModel
+        >>> obs_dim, act_dim = 5, 2
+        >>> net = torch.nn.Sequential(torch.nn.Linear(obs_dim, act_dim), AddStateIndependentNormalScale(act_dim))
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True)
+        >>> idm = InverseDynamicsModel(obs_dim, act_dim)
+        >>> loss = KLToInverseModelLoss(actor, idm, coef=10.0)
+        >>> expert = TensorDict({"observation": torch.randn(32, obs_dim),
+        ...                      "next": {"observation": torch.randn(32, obs_dim)}}, [32])
+        >>> out = loss(expert)
+        >>> out["loss_kl_idm"].backward()
+        >>> sorted(out.keys())
+        ['kl_idm', 'kl_idm_weight', 'loss_kl_idm']
+        >>> any(p.grad is not None for p in idm.parameters())
+        False
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Where the expert batch holds its states.
+
+        Attributes:
+            observation (NestedKey): expert state ``s``. Defaults to ``"observation"``.
+            next_observation (NestedKey): expert next state ``s'``. Defaults to
+                ``("next", "observation")``.
+        """
+
+        observation: NestedKey = "observation"
+        next_observation: NestedKey = ("next", "observation")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_kl_idm", "kl_idm", "kl_idm_weight"]
+
+    actor_network: ProbabilisticTensorDictSequential
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        inverse_model: InverseDynamicsModel,
+        *,
+        coef: float = 1.0,
+        direction: Literal["forward", "reverse"] = "forward",
+        estimator: Literal["auto", "analytic", "mc"] = "auto",
+        num_samples: int = 1,
+        weight: Literal["none", "policy_variance"] = "none",
+        clamp_eps: float = 1e-4,
+        reduction: Literal["mean", "sum", "none"] | None = None,
+    ) -> None:
+        for name, value, allowed in (
+            ("direction", direction, _DIRECTIONS),
+            ("estimator", estimator, _ESTIMATORS),
+            ("weight", weight, _WEIGHTS),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}.")
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}.")
+        if len(actor_network.in_keys) != 1:
+            raise ValueError(
+                "KLToInverseModelLoss expects a policy reading one observation key, got "
+                f"in_keys={actor_network.in_keys}."
+            )
+        super().__init__()
+        self.convert_to_functional(actor_network, "actor_network")
+        # A frozen teacher: stored outside nn.Module registration so parameters() is the actor's.
+        self.__dict__["inverse_model"] = inverse_model
+        self.register_buffer("coef", torch.tensor(float(coef)))
+        self.direction = direction
+        self.estimator = estimator
+        self.num_samples = num_samples
+        self.weight = weight
+        self.clamp_eps = clamp_eps
+        self.reduction = "mean" if reduction is None else reduction
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return [self.tensor_keys.observation, self.tensor_keys.next_observation]
+
+    def _module_inputs(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.tensor_keys.observation)
+        next_obs = tensordict.get(self.tensor_keys.next_observation)
+        idm = self.inverse_model
+        inputs = TensorDict(batch_size=tensordict.batch_size, device=tensordict.device)
+        inputs.set(self.actor_network.in_keys[0], obs)
+        inputs.set(idm.observation_key, obs)
+        inputs.set(idm.next_observation_key, next_obs)
+        return inputs
+
+    def _use_analytic(self, p_idm: D.Distribution, pi: D.Distribution) -> bool:
+        closed_form = _is_diagonal_gaussian(p_idm) and _is_diagonal_gaussian(pi)
+        if self.estimator == "analytic" and not closed_form:
+            raise ValueError(
+                "estimator='analytic' needs a one-component IDM and a diagonal Gaussian policy; got "
+                f"{type(p_idm).__name__} and {type(pi).__name__}. Use estimator='mc'."
+            )
+        return closed_form and self.estimator != "mc"
+
+    def _clamp_to_support(self, action: torch.Tensor, pi: D.Distribution) -> torch.Tensor:
+        if not isinstance(pi, TanhNormal):
+            return action
+        margin = self.clamp_eps * (pi.high - pi.low)
+        return action.clamp(pi.low + margin, pi.high - margin)
+
+    def _kl(self, p_idm: D.Distribution, pi: D.Distribution) -> torch.Tensor:
+        if self._use_analytic(p_idm, pi):
+            pair = (p_idm, pi) if self.direction == "forward" else (pi, p_idm)
+            return D.kl_divergence(*pair)
+        shape = torch.Size([self.num_samples])
+        if self.direction == "forward":
+            action = self._clamp_to_support(p_idm.sample(shape), pi)
+            return (p_idm.log_prob(action) - pi.log_prob(action)).mean(0)
+        action = pi.rsample(shape)
+        return (pi.log_prob(action) - p_idm.log_prob(action)).mean(0)
+
+    def _weight(self, pi: D.Distribution) -> torch.Tensor:
+        if self.weight == "none":
+            return torch.ones((), device=self.coef.device)
+        return (2 * _policy_std(pi).pow(2)).mean().detach()
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = self._module_inputs(tensordict)
+        with torch.no_grad():
+            p_idm = self.inverse_model.get_dist(inputs)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            pi = self.actor_network.get_dist(inputs)
+        kl = self._kl(p_idm, pi)
+        weight = self._weight(pi)
+        loss = self._reduce_loss(self.coef * weight * kl, tensordict=tensordict)
+        out = TensorDict(loss_kl_idm=loss, kl_idm=kl.mean().detach(), kl_idm_weight=weight)
+        self._clear_weakrefs(tensordict, out, "actor_network_params")
+        return out
