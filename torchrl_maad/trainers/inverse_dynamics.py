@@ -101,7 +101,8 @@ class InverseDynamicsTrainer:
         model = loss_module.inverse_model
         if device is None:
             device = next(model.parameters()).device
-        self.optimizer = optimizer or torch.optim.Adam(model.parameters(), lr=lr)
+        # foreach: one fused update instead of a Python loop over tensors (much faster on CPU).
+        self.optimizer = optimizer or torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
         self.batch_size = batch_size
         self.patience = patience
         self.max_steps = max_steps
