@@ -43,8 +43,10 @@ class MixtureDensityNetwork(nn.Module):
             ``"fixed"`` (the constant ``init_std``; the released scripts used 0.01).
         init_std (float): initial (or fixed) standard deviation. Defaults to ``1.0``.
         min_std (float): lower bound on the standard deviation. Defaults to ``1e-4``.
-        normalizer (nn.Module, optional): callable applied to ``s`` and ``s'``, typically a shared
-            :class:`~torchrl_maad.modules.RunningObservationNorm`. ``None`` means identity.
+        normalizer (nn.Module, optional): callable applied to ``s`` and ``s'``, typically the shared
+            :class:`~torchrl_maad.modules.RunningObservationNorm`. ``None`` means identity. It is
+            held by reference, not registered as a submodule: it is not in ``state_dict()`` and
+            ``.to()`` does not move it; whoever owns it saves and moves it.
     """
 
     def __init__(
@@ -72,7 +74,9 @@ class MixtureDensityNetwork(nn.Module):
         self.num_components = num_components
         self.std_mode = std_mode
         self.min_std = min_std
-        self.normalizer = normalizer
+        # Held by reference, not registered: the training loop owns (moves, checkpoints) the one
+        # normaliser every network shares, and functional copies made by losses must not snapshot it.
+        self.__dict__["normalizer"] = normalizer
         hidden = num_cells[-1] if num_cells else 2 * observation_dim
         self.trunk = MLP(
             in_features=2 * observation_dim,

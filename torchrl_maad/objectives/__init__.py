@@ -1,4 +1,10 @@
+from torchrl_maad.objectives.adversarial import AdversarialDiscriminatorLoss, bernoulli_entropy_from_logits
 from torchrl_maad.objectives.inverse_dynamics import InverseDynamicsLoss
 from torchrl_maad.objectives.kl_inverse_model import KLToInverseModelLoss
 
-__all__ = ["InverseDynamicsLoss", "KLToInverseModelLoss"]
+__all__ = [
+    "AdversarialDiscriminatorLoss",
+    "bernoulli_entropy_from_logits",
+    "InverseDynamicsLoss",
+    "KLToInverseModelLoss",
+]

@@ -1,0 +1,3 @@
+from torchrl_maad.envs.transforms import AdversarialRewardTransform
+
+__all__ = ["AdversarialRewardTransform"]

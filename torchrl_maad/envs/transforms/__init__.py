@@ -1,0 +1,3 @@
+from torchrl_maad.envs.transforms._adversarial import AdversarialRewardTransform
+
+__all__ = ["AdversarialRewardTransform"]
