@@ -168,7 +168,7 @@ class ExpertDemos:
         parts, returns = [], []
         for index, ep in enumerate(episodes):
             ep = ep.reshape(-1)
-            if ep.numel() == 0:
+            if ep.batch_size.numel() == 0:
                 raise DemoFormatError(f"<memory>: episode {index} is empty.")
             next_obs = ep.get(("next", "observation"))
             if not torch.allclose(next_obs[:-1].float(), ep.get("observation")[1:].float()):
@@ -176,7 +176,7 @@ class ExpertDemos:
                     f"<memory>: episode {index}: ('next', 'observation')[t] != observation[t+1]; "
                     "pass whole episodes, one per entry."
                 )
-            T = ep.numel()
+            T = ep.batch_size.numel()
             parts.append(
                 TensorDict(
                     {
@@ -203,7 +203,7 @@ class ExpertDemos:
             suite=suite,
             observation_shape=list(data.get("observation").shape[1:]),
             action_shape=list(data.get("action").shape[1:]),
-            episode_lengths=[p.numel() for p in parts],
+            episode_lengths=[p.batch_size.numel() for p in parts],
             expert_return_mean=float(np.mean(returns)),
             expert_return_std=float(np.std(returns)),
             random_return_mean=None if rand is None else float(rand.mean()),
@@ -240,7 +240,7 @@ class ExpertDemos:
 
     # ------------------------------------------------------------------ views
     def __len__(self) -> int:
-        return self._data.numel()
+        return self._data.batch_size.numel()
 
     @property
     def num_episodes(self) -> int:
@@ -378,7 +378,7 @@ def _assemble(arrays: dict, metadata: DemoMetadata, path) -> TensorDict:
 
 
 def _validate(data: TensorDictBase, metadata: DemoMetadata, source) -> None:
-    n = data.numel()
+    n = data.batch_size.numel()
     if n == 0:
         raise _error(source, "the demos hold no transitions.")
     if metadata.num_transitions != n:

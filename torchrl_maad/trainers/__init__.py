@@ -1,7 +1,35 @@
+from torchrl_maad.trainers.evaluation import evaluate_policy, normalized_return
+from torchrl_maad.trainers.imitation import (
+    AdversarialParts,
+    History,
+    ImitationTrainer,
+    PPOParts,
+    RegularizerParts,
+    TrainerConfig,
+)
 from torchrl_maad.trainers.inverse_dynamics import (
     InverseDynamicsStats,
     InverseDynamicsTrainer,
     r2_score,
 )
+from torchrl_maad.trainers.methods import METHODS, Method, get_method
+from torchrl_maad.trainers.offline import behavior_cloning, relabel_with_inverse_model
 
-__all__ = ["InverseDynamicsStats", "InverseDynamicsTrainer", "r2_score"]
+__all__ = [
+    "AdversarialParts",
+    "History",
+    "ImitationTrainer",
+    "InverseDynamicsStats",
+    "InverseDynamicsTrainer",
+    "METHODS",
+    "Method",
+    "PPOParts",
+    "RegularizerParts",
+    "TrainerConfig",
+    "behavior_cloning",
+    "evaluate_policy",
+    "get_method",
+    "normalized_return",
+    "r2_score",
+    "relabel_with_inverse_model",
+]

@@ -1,0 +1,411 @@
+"""Algorithm 1 of the paper as one readable loop, shared by PPO experts, MAAD and the ILO baselines."""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from tqdm import tqdm
+
+from torchrl_maad.trainers import checkpoint as ckpt
+from torchrl_maad.trainers.evaluation import evaluate_policy, normalized_return
+from torchrl_maad.trainers.inverse_dynamics import InverseDynamicsTrainer
+from torchrl_maad.trainers.methods import Method
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainerConfig:
+    """The loop's scalar settings (every budget counted in env interactions, all envs together)."""
+
+    total_frames: int
+    ppo_epochs: int = 10
+    minibatch_size: int = 64
+    max_grad_norm: float | None = 0.5
+    anneal_lr: bool = True
+    standardize_advantage: bool = True
+    kl_batch_size: int | None = 256
+    bc_batch_size: int = 256
+    bc_coef: float = 1.0
+    disc_batch_size: int = 64
+    disc_epochs: int = 1
+    eval_every_frames: int = 50_000
+    eval_episodes: int = 10
+    final_eval_episodes: int = 50
+    eval_max_steps: int = 1000
+    checkpoint_every_frames: int = 100_000
+
+    def __post_init__(self):
+        if self.total_frames <= 0 or self.minibatch_size <= 0 or self.ppo_epochs <= 0:
+            raise ValueError("total_frames, minibatch_size and ppo_epochs must be positive.")
+
+
+@dataclass
+class PPOParts:
+    """Policy optimisation: actor, critic, ``ClipPPOLoss``, ``GAE`` and their optimisers."""
+
+    actor: nn.Module
+    critic: nn.Module
+    loss: nn.Module
+    advantage: nn.Module
+    actor_optimizer: torch.optim.Optimizer
+    critic_optimizer: torch.optim.Optimizer
+
+
+@dataclass
+class AdversarialParts:
+    """Discriminator, its loss and optimiser, and the expert samples it sees (subsampled)."""
+
+    discriminator: nn.Module
+    loss: nn.Module
+    optimizer: torch.optim.Optimizer
+    expert_data: TensorDictBase
+
+
+@dataclass
+class RegularizerParts:
+    """The policy regulariser added to every PPO minibatch: KL-to-IDM (MAAD) or BC (GAIL-BC)."""
+
+    loss: nn.Module
+    expert_data: TensorDictBase
+    loss_key: str
+    idm_trainer: InverseDynamicsTrainer | None = None
+
+
+@dataclass
+class History:
+    """Evaluation results over training (also written to ``eval.csv`` and plotted)."""
+
+    frames: list[int] = field(default_factory=list)
+    mean_action_return: list[float] = field(default_factory=list)
+    sampled_return: list[float] = field(default_factory=list)
+    normalized_return: list[float] = field(default_factory=list)
+
+
+class ImitationTrainer:
+    """Collect; update the normaliser; train the IDM; surrogate rewards; GAE; PPO (+ regulariser); D.
+
+    Args:
+        method (Method): which row of the methods table this run is.
+        collector: a TorchRL collector yielding agent batches (``total_frames=-1``: the loop stops).
+        normalizer: the running observation normaliser shared by every network.
+        ppo (PPOParts): actor, critic, ``ClipPPOLoss``, ``GAE``, optimisers.
+        config (TrainerConfig): budgets and PPO settings.
+
+    Keyword Args:
+        reward (callable): ``batch -> batch`` writing ``("next", reward_key)``; for trajectory
+            rewards it may return only complete episodes. ``None`` keeps the env reward.
+        reward_key (str): the reward PPO optimises. Defaults to ``"reward"``.
+        adversarial (AdversarialParts, optional): discriminator updated after PPO.
+        regularizer (RegularizerParts, optional): KL-to-IDM or BC term.
+        eval_env: env for evaluation rollouts; ``None`` skips evaluation.
+        logger: a TorchRL logger (``log_scalar(name, value, step)``), or ``None``.
+        output_dir (Path): checkpoints, ``eval.csv`` and the learning-curve PNG.
+        reference_returns (tuple, optional): ``(expert, random)`` returns for normalisation.
+        reward_state (callable pair, optional): ``(get_state, set_state)`` of a stateful reward
+            (pending episode tails, frozen scales) for checkpoints.
+        progress (bool): show a tqdm bar. Defaults to ``True``.
+    """
+
+    def __init__(
+        self,
+        method: Method,
+        collector,
+        normalizer,
+        ppo: PPOParts,
+        config: TrainerConfig,
+        *,
+        reward: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        reward_key: str = "reward",
+        adversarial: AdversarialParts | None = None,
+        regularizer: RegularizerParts | None = None,
+        eval_env=None,
+        logger=None,
+        output_dir: str | Path = ".",
+        reference_returns: tuple[float, float] | None = None,
+        reward_state: tuple[Callable[[], dict], Callable[[dict], None]] | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.method = method
+        self.collector = collector
+        self.normalizer = normalizer
+        self.ppo = ppo
+        self.config = config
+        self.reward = reward
+        self.reward_key = reward_key
+        self.adversarial = adversarial
+        self.regularizer = regularizer
+        self.eval_env = eval_env
+        self.logger = logger
+        self.output_dir = Path(output_dir)
+        self.reference_returns = reference_returns
+        self.reward_state = reward_state
+        self.progress = progress
+        self.frames = 0
+        self.iteration = 0
+        self.history = History()
+        self._next_eval = config.eval_every_frames
+        self._next_checkpoint = config.checkpoint_every_frames
+        self._base_lr = [g["lr"] for g in ppo.actor_optimizer.param_groups]
+
+    # ------------------------------------------------------------------ the loop
+    def train(self) -> History:
+        bar = tqdm(total=self.config.total_frames, initial=self.frames, unit="frames", disable=not self.progress,
+                   dynamic_ncols=True, desc=self.method.name)
+        start, start_frames = time.perf_counter(), self.frames
+        try:
+            for batch in self.collector:
+                logs = self._iteration(batch)
+                fps = (self.frames - start_frames) / max(time.perf_counter() - start, 1e-9)
+                logs["time/fps"] = fps
+                self._maybe_evaluate(logs)
+                self._log(logs)
+                bar.update(batch.batch_size.numel())
+                bar.set_postfix(self._postfix(logs, fps), refresh=False)
+                if self.frames >= self._next_checkpoint:
+                    self.save_checkpoint()
+                    self._next_checkpoint += self.config.checkpoint_every_frames
+                if self.frames >= self.config.total_frames:
+                    break
+        except BaseException:
+            # Keep what was learned: a crash or Ctrl-C leaves a resumable checkpoint behind.
+            self.save_checkpoint()
+            raise
+        finally:
+            bar.close()
+        self.save_checkpoint()
+        self.final_evaluation()
+        return self.history
+
+    def _iteration(self, batch: TensorDictBase) -> dict[str, float]:
+        self.iteration += 1
+        self.frames += batch.batch_size.numel()
+        logs = self._episode_stats(batch)
+        self.normalizer.update(batch.get("observation"))
+        if self.regularizer is not None and self.regularizer.idm_trainer is not None:
+            idm = self.regularizer.idm_trainer
+            idm.extend(batch)
+            logs.update(idm.train().to_dict("idm/"))
+        agent_batch = batch
+        if self.reward is not None:
+            with torch.no_grad():
+                batch = self.reward(batch)
+        if batch.batch_size.numel() > 0:
+            logs["train/surrogate_reward"] = batch.get(("next", self.reward_key)).float().mean().item()
+            logs.update(self._ppo_update(batch))
+        logs["train/ppo_frames"] = batch.batch_size.numel()
+        if self.adversarial is not None:
+            logs.update(self._discriminator_update(agent_batch))
+        return logs
+
+    # ------------------------------------------------------------------ PPO
+    def _anneal(self) -> None:
+        if not self.config.anneal_lr:
+            return
+        frac = max(0.0, 1.0 - self.frames / self.config.total_frames)
+        for group, lr in zip(self.ppo.actor_optimizer.param_groups, self._base_lr):
+            group["lr"] = lr * frac
+
+    def _ppo_update(self, batch: TensorDictBase) -> dict[str, float]:
+        cfg, ppo = self.config, self.ppo
+        self._anneal()
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(cfg.ppo_epochs):
+            with torch.no_grad():
+                batch = ppo.advantage(batch)
+            flat = batch.reshape(-1)
+            if cfg.standardize_advantage:
+                adv = flat.get("advantage")
+                flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+            for index in torch.randperm(flat.batch_size.numel()).split(cfg.minibatch_size):
+                out = self._minibatch_step(flat[index])
+                for k, v in out.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                count += 1
+        return {f"ppo/{k}": v / count for k, v in sums.items()}
+
+    def _regularizer_batch(self, size: int | None) -> TensorDictBase:
+        data = self.regularizer.expert_data
+        if size is None or size >= data.batch_size.numel():
+            return data
+        return data[torch.randint(data.batch_size.numel(), (size,), device=data.device)]
+
+    def _minibatch_step(self, minibatch: TensorDictBase) -> dict[str, float]:
+        ppo, cfg = self.ppo, self.config
+        out = ppo.loss(minibatch)
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        logs = {k: v.item() for k, v in out.items() if v.numel() == 1}
+        if self.regularizer is not None:
+            size = cfg.kl_batch_size if self.method.regularizer == "kl_idm" else cfg.bc_batch_size
+            reg = self.regularizer.loss(self._regularizer_batch(size))
+            term = reg[self.regularizer.loss_key]
+            if self.method.regularizer == "bc":
+                term = cfg.bc_coef * term
+            loss = loss + term
+            logs.update({k: v.item() for k, v in reg.items() if v.numel() == 1})
+        ppo.actor_optimizer.zero_grad(set_to_none=True)
+        ppo.critic_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.max_grad_norm is not None:
+            logs["grad_norm_actor"] = nn.utils.clip_grad_norm_(ppo.actor.parameters(), cfg.max_grad_norm).item()
+            nn.utils.clip_grad_norm_(ppo.critic.parameters(), cfg.max_grad_norm)
+        ppo.actor_optimizer.step()
+        ppo.critic_optimizer.step()
+        return logs
+
+    # ------------------------------------------------------------------ discriminator
+    def _discriminator_update(self, agent_batch: TensorDictBase) -> dict[str, float]:
+        adv, cfg = self.adversarial, self.config
+        keys = list(adv.discriminator.in_keys)
+        agent = agent_batch.reshape(-1).select(*keys)
+        expert = adv.expert_data.select(*keys)
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(cfg.disc_epochs):
+            for index in torch.randperm(expert.batch_size.numel()).split(cfg.disc_batch_size):
+                agent_index = torch.randint(agent.batch_size.numel(), (len(index),))
+                td = TensorDict({"expert": expert[index], "agent": agent[agent_index]}, [])
+                out = adv.loss(td)
+                loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+                adv.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                adv.optimizer.step()
+                for k, v in out.items():
+                    sums[k] = sums.get(k, 0.0) + v.item()
+                count += 1
+        return {f"discriminator/{k}": v / count for k, v in sums.items()}
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _episode_stats(self, batch: TensorDictBase) -> dict[str, float]:
+        done = batch.get(("next", "done"))
+        if "episode_reward" not in batch.get("next").keys() or not done.any():
+            return {}
+        returns = batch.get(("next", "episode_reward"))[done]
+        logs = {"train/episode_return": returns.mean().item()}
+        if "step_count" in batch.get("next").keys():
+            logs["train/episode_length"] = batch.get(("next", "step_count"))[done].float().mean().item()
+        return logs
+
+    def _maybe_evaluate(self, logs: dict) -> None:
+        if self.eval_env is None or self.frames < self._next_eval:
+            return
+        while self._next_eval <= self.frames:
+            self._next_eval += self.config.eval_every_frames
+        logs.update(self.evaluate(self.config.eval_episodes))
+
+    def evaluate(self, episodes: int, prefix: str = "eval") -> dict[str, float]:
+        """Returns with the mean action and with sampled actions (the original evaluated sampled)."""
+        actor, cfg = self.ppo.actor, self.config
+        mean_ret = evaluate_policy(self.eval_env, actor, episodes=episodes, deterministic=True, max_steps=cfg.eval_max_steps)
+        sampled = evaluate_policy(self.eval_env, actor, episodes=episodes, deterministic=False, max_steps=cfg.eval_max_steps)
+        logs = {
+            f"{prefix}/return_mean_action": float(mean_ret.mean()),
+            f"{prefix}/return_mean_action_std": float(mean_ret.std()),
+            f"{prefix}/return_sampled": float(sampled.mean()),
+        }
+        norm = math.nan
+        if self.reference_returns is not None:
+            norm = normalized_return(float(mean_ret.mean()), *self.reference_returns)
+            logs[f"{prefix}/normalized_return"] = norm
+            logs[f"{prefix}/normalized_return_sampled"] = normalized_return(float(sampled.mean()), *self.reference_returns)
+        if prefix == "eval":
+            h = self.history
+            h.frames.append(self.frames)
+            h.mean_action_return.append(float(mean_ret.mean()))
+            h.sampled_return.append(float(sampled.mean()))
+            h.normalized_return.append(norm)
+            self._write_history()
+        return logs
+
+    def final_evaluation(self) -> dict[str, float]:
+        if self.eval_env is None:
+            return {}
+        logs = self.evaluate(self.config.final_eval_episodes, prefix="final")
+        self._log(logs)
+        summary = {"frames": self.frames, **logs}
+        (self.output_dir / "final.json").write_text(__import__("json").dumps(summary, indent=2))
+        return logs
+
+    def _write_history(self) -> None:
+        from torchrl_maad.analysis.plots import plot_learning_curve
+
+        h = self.history
+        self.output_dir.mkdir(parents=True, exist_ok=True)
+        rows = ["frames,return_mean_action,return_sampled,normalized_return"]
+        rows += [f"{f},{m},{s},{n}" for f, m, s, n in zip(h.frames, h.mean_action_return, h.sampled_return, h.normalized_return)]
+        (self.output_dir / "eval.csv").write_text("\n".join(rows) + "\n")
+        plot_learning_curve(h, self.output_dir / "learning_curve.png", title=self.method.name,
+                            reference_returns=self.reference_returns)
+
+    def _log(self, logs: dict[str, float]) -> None:
+        if self.logger is None:
+            return
+        for name, value in logs.items():
+            if value is not None and np.isfinite(value):
+                self.logger.log_scalar(name, float(value), step=self.frames)
+
+    @staticmethod
+    def _postfix(logs: dict, fps: float) -> dict:
+        post = {"fps": f"{fps:.0f}"}
+        for key, name in (("eval/return_mean_action", "eval"), ("train/episode_return", "ret")):
+            if key in logs:
+                post[name] = f"{logs[key]:.1f}"
+        return post
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        state = {
+            "method": self.method.name,
+            "frames": self.frames,
+            "iteration": self.iteration,
+            "next_eval": self._next_eval,
+            "next_checkpoint": self._next_checkpoint,
+            "history": asdict(self.history),
+            "config": asdict(self.config),
+            "normalizer": self.normalizer.state_dict(),
+            "actor": self.ppo.actor.state_dict(),
+            "critic": self.ppo.critic.state_dict(),
+            "actor_optimizer": self.ppo.actor_optimizer.state_dict(),
+            "critic_optimizer": self.ppo.critic_optimizer.state_dict(),
+            "rng": ckpt.rng_state(),
+        }
+        if self.adversarial is not None:
+            state["discriminator"] = self.adversarial.discriminator.state_dict()
+            state["discriminator_optimizer"] = self.adversarial.optimizer.state_dict()
+        if self.regularizer is not None and self.regularizer.idm_trainer is not None:
+            state["idm"] = self.regularizer.idm_trainer.state_dict()
+        if self.reward_state is not None:
+            state["reward"] = self.reward_state[0]()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["method"] != self.method.name:
+            raise ValueError(f"checkpoint is a {state['method']!r} run, this is {self.method.name!r}.")
+        self.frames, self.iteration = state["frames"], state["iteration"]
+        self._next_eval, self._next_checkpoint = state["next_eval"], state["next_checkpoint"]
+        self.history = History(**state["history"])
+        self.normalizer.load_state_dict(state["normalizer"])
+        self.ppo.actor.load_state_dict(state["actor"])
+        self.ppo.critic.load_state_dict(state["critic"])
+        self.ppo.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.ppo.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        if self.adversarial is not None:
+            self.adversarial.discriminator.load_state_dict(state["discriminator"])
+            self.adversarial.optimizer.load_state_dict(state["discriminator_optimizer"])
+        if self.regularizer is not None and self.regularizer.idm_trainer is not None:
+            self.regularizer.idm_trainer.load_state_dict(state["idm"])
+        if self.reward_state is not None and "reward" in state:
+            self.reward_state[1](state["reward"])
+        ckpt.set_rng_state(state["rng"])
+
+    def save_checkpoint(self) -> Path:
+        return ckpt.save_atomic(self.state_dict(), self.output_dir / "checkpoint.pt")
