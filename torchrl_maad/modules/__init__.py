@@ -2,6 +2,12 @@ from torchrl_maad.modules.discriminator import Discriminator, DiscriminatorNet
 from torchrl_maad.modules.distributions import GaussianMixture
 from torchrl_maad.modules.inverse_dynamics import InverseDynamicsModel, MixtureDensityNetwork
 from torchrl_maad.modules.normalizer import RunningObservationNorm
+from torchrl_maad.modules.policies import (
+    NormalizedInput,
+    make_gaussian_actor,
+    make_mlp,
+    make_value_network,
+)
 
 __all__ = [
     "Discriminator",
@@ -9,5 +15,9 @@ __all__ = [
     "GaussianMixture",
     "InverseDynamicsModel",
     "MixtureDensityNetwork",
+    "NormalizedInput",
     "RunningObservationNorm",
+    "make_gaussian_actor",
+    "make_mlp",
+    "make_value_network",
 ]

@@ -1,0 +1,250 @@
+"""Wiring: turn a resolved recipe config into TorchRL/torchrl_maad objects. No training logic here."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from torchrl_maad.data import ExpertDemos, load_demos
+from torchrl_maad.envs import make_env
+from torchrl_maad.modules import (
+    Discriminator,
+    InverseDynamicsModel,
+    RunningObservationNorm,
+    make_gaussian_actor,
+    make_value_network,
+)
+from torchrl_maad.objectives import AdversarialDiscriminatorLoss, InverseDynamicsLoss, KLToInverseModelLoss
+from torchrl_maad.trainers import (
+    AdversarialParts,
+    ImitationTrainer,
+    InverseDynamicsTrainer,
+    Method,
+    PPOParts,
+    RegularizerParts,
+    TrainerConfig,
+)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+IMITATION_REWARD = "imitation_reward"
+
+
+def resolve_path(path: str | Path) -> Path:
+    """A relative path is looked up from the working directory, then from the repository root."""
+    path = Path(path)
+    if path.is_absolute() or path.exists():
+        return path
+    return REPO_ROOT / path
+
+
+def activation(name: str) -> type[nn.Module]:
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; choose from {sorted(ACTIVATIONS)}.") from None
+
+
+def load_expert_demos(cfg: DictConfig, env) -> ExpertDemos:
+    path = resolve_path(cfg.demos)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no demos at {path} for {cfg.env.id}: train an expert (method=ppo) and write demos with "
+            "recipes/make_demos.py, or pass demos=<file>."
+        )
+    return load_demos(path, env=env)
+
+
+def env_dims(env) -> tuple[int, int]:
+    return env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+
+
+def build_networks(cfg: DictConfig, obs_dim: int, act_dim: int, device):
+    normalizer = RunningObservationNorm(obs_dim, device=device)
+    common = dict(
+        num_cells=list(cfg.policy.num_cells),
+        activation_class=activation(cfg.policy.activation),
+        layer_norm=cfg.policy.layer_norm,
+        normalizer=normalizer,
+    )
+    actor = make_gaussian_actor(obs_dim, act_dim, init_std=cfg.policy.init_std, **common).to(device)
+    critic = make_value_network(obs_dim, **common).to(device)
+    return normalizer, actor, critic
+
+
+def build_ppo(cfg: DictConfig, actor, critic, reward_key: str) -> PPOParts:
+    p = cfg.ppo
+    loss = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=p.clip_epsilon,
+        entropy_bonus=p.entropy_coeff > 0,
+        entropy_coeff=p.entropy_coeff,
+        critic_coeff=p.critic_coeff,
+        loss_critic_type="l2",
+        normalize_advantage=False,
+        clip_value=p.clip_value,
+    )
+    advantage = GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False)
+    loss.set_keys(reward=reward_key)
+    advantage.set_keys(reward=reward_key)
+    return PPOParts(
+        actor=actor,
+        critic=critic,
+        loss=loss,
+        advantage=advantage,
+        actor_optimizer=torch.optim.Adam(actor.parameters(), lr=cfg.policy.lr),
+        critic_optimizer=torch.optim.Adam(critic.parameters(), lr=cfg.policy.critic_lr),
+    )
+
+
+def build_idm_trainer(cfg: DictConfig, obs_dim: int, act_dim: int, normalizer, device) -> InverseDynamicsTrainer:
+    i = cfg.idm
+    idm = InverseDynamicsModel(
+        obs_dim,
+        act_dim,
+        num_components=i.num_components,
+        num_cells=list(i.num_cells),
+        std_mode=i.std_mode,
+        init_std=i.init_std,
+        normalizer=normalizer,
+    ).to(device)
+    return InverseDynamicsTrainer(
+        InverseDynamicsLoss(idm, loss_type=i.loss_type),
+        lr=i.lr,
+        capacity=i.capacity,
+        batch_size=i.batch_size,
+        patience=i.patience,
+        max_steps=i.max_steps,
+        device=device,
+    )
+
+
+def build_regularizer(cfg, method: Method, actor, demos: ExpertDemos, idm_trainer, device) -> RegularizerParts | None:
+    if method.regularizer == "kl_idm":
+        r = cfg.regularizer
+        loss = KLToInverseModelLoss(
+            actor,
+            idm_trainer.loss_module.inverse_model,
+            coef=r.coef,
+            direction=r.direction,
+            num_samples=r.num_samples,
+            weight=r.weight,
+        )
+        return RegularizerParts(loss, demos.observations().to(device), "loss_kl_idm", idm_trainer)
+    if method.regularizer == "bc":
+        from torchrl.objectives import BCLoss
+
+        loss = BCLoss(actor, loss_function=None if cfg.bc.loss == "nll" else cfg.bc.loss)
+        data = demos.with_actions().select("observation", "action").to(device)
+        return RegularizerParts(loss, data, "loss_bc")
+    return None
+
+
+def build_adversarial(cfg, method: Method, obs_dim: int, act_dim: int, normalizer, demos: ExpertDemos, device):
+    d = cfg.discriminator
+    if method.discriminator_inputs == "sa":
+        in_keys, sizes = ["observation", "action"], [obs_dim, act_dim]
+        expert = demos.subsample(d.subsample, with_actions=True).select(*in_keys)
+    else:
+        in_keys, sizes = ["observation", ("next", "observation")], [obs_dim, obs_dim]
+        expert = demos.subsample(d.subsample).select(*in_keys)
+    disc = Discriminator(
+        sizes, in_keys=in_keys, num_cells=list(d.num_cells), spectral_norm=d.spectral_norm, normalizer=normalizer
+    ).to(device)
+    loss = AdversarialDiscriminatorLoss(
+        disc, entropy_coeff=d.entropy_coeff, gp_lambda=d.gp_lambda, gradient_penalty=d.gradient_penalty
+    )
+    return AdversarialParts(disc, loss, torch.optim.Adam(disc.parameters(), lr=d.lr), expert.to(device))
+
+
+def build_reward(cfg, method: Method, adversarial, demos, normalizer, device):
+    """The surrogate reward as ``(callable, reward_key, (get_state, set_state) | None)``."""
+    if method.reward == "env":
+        return None, "reward", None
+    if method.reward == "adversarial":
+        from torchrl_maad.envs.transforms import AdversarialRewardTransform
+
+        transform = AdversarialRewardTransform(adversarial.discriminator, out_keys=[IMITATION_REWARD])
+        return transform, IMITATION_REWARD, None
+    return build_trajectory_reward(cfg, method, demos, normalizer)
+
+
+def build_trajectory_reward(cfg, method: Method, demos: ExpertDemos, normalizer):
+    """TM or OT on whole episodes; the transform keeps unfinished episode tails between batches."""
+    from torchrl_maad.envs.transforms import OptimalTransportRewardTransform, TrajectoryMatchingRewardTransform
+
+    t = cfg.trajectory
+    kwargs = dict(out_key=IMITATION_REWARD, normalizer=normalizer if t.features == "normalized" else None)
+    if t.scale is not None:
+        kwargs["scale"] = t.scale
+    if t.auto_scale is not None:
+        kwargs["auto_scale"] = t.auto_scale
+    if method.reward == "trajectory_matching":
+        transform = TrajectoryMatchingRewardTransform(demos, **kwargs)
+    else:
+        transform = OptimalTransportRewardTransform(
+            demos, metric=t.metric, reg=t.sinkhorn_reg, num_iters=t.sinkhorn_iters, **kwargs
+        )
+    state = (transform.state_dict, transform.load_state_dict)
+    return transform.inv, IMITATION_REWARD, state
+
+
+def build_collector(cfg, actor, device) -> tuple[Collector, object]:
+    env = make_env(cfg.env.id, num_envs=cfg.collector.num_envs, seed=cfg.seed)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=-1,
+        policy_device=device,
+        env_device="cpu",
+        storing_device=device,
+    )
+    collector.set_seed(cfg.seed)
+    return collector, env
+
+
+def build_logger(cfg, output_dir: Path):
+    backend = cfg.logger.backend
+    if backend in (None, "none", ""):
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs = {}
+    if backend == "wandb":
+        kwargs["wandb_kwargs"] = {
+            "mode": cfg.logger.mode,
+            "project": cfg.logger.project,
+            "group": cfg.logger.group,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "dir": str(output_dir),
+        }
+    return get_logger(backend, logger_name=str(output_dir), experiment_name=cfg.experiment, **kwargs)
+
+
+def trainer_config(cfg) -> TrainerConfig:
+    return TrainerConfig(
+        total_frames=cfg.collector.total_frames,
+        ppo_epochs=cfg.ppo.epochs,
+        minibatch_size=cfg.ppo.minibatch_size,
+        max_grad_norm=cfg.ppo.max_grad_norm,
+        anneal_lr=cfg.ppo.anneal_lr,
+        standardize_advantage=cfg.ppo.standardize_advantage,
+        kl_batch_size=cfg.regularizer.batch_size,
+        bc_batch_size=cfg.regularizer.batch_size or 256,
+        bc_coef=cfg.bc.coef,
+        disc_batch_size=cfg.discriminator.batch_size,
+        disc_epochs=cfg.discriminator.epochs,
+        eval_every_frames=cfg.eval.every_frames,
+        eval_episodes=cfg.eval.episodes,
+        final_eval_episodes=cfg.eval.final_episodes,
+        eval_max_steps=cfg.eval.max_steps,
+        checkpoint_every_frames=cfg.checkpoint.every_frames,
+    )
+

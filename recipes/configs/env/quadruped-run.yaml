@@ -1,0 +1,9 @@
+# @package _global_
+env:
+  id: quadruped-run
+  suite: dm_control
+  demos: demos/quadruped-run.npz
+regularizer:
+  coef: 1.0           # released DMC scripts
+policy:
+  num_cells: [256, 256]

@@ -1,0 +1,9 @@
+# @package _global_
+env:
+  id: quadruped-walk
+  suite: dm_control
+  demos: demos/quadruped-walk.npz
+regularizer:
+  coef: 1.0           # released DMC scripts
+policy:
+  num_cells: [256, 256]

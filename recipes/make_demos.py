@@ -1,0 +1,90 @@
+"""Roll out a trained expert into the demo format: ``python recipes/make_demos.py <ppo run dir>``.
+
+Writes ``N`` episodes (default 16 x up to 1000 steps) of the expert, plus the return of a uniform
+random policy over ``random_episodes`` episodes, into one ``torchrl_maad.data`` file.
+
+    python recipes/make_demos.py outputs/ppo_Hopper-v5_s0/<date> --out demos/Hopper-v5.npz
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+from torchrl.envs import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.modules import RandomPolicy  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import builders  # noqa: E402
+from torchrl_maad.data import ExpertDemos  # noqa: E402
+from torchrl_maad.trainers import checkpoint as ckpt  # noqa: E402
+
+
+def load_expert(run_dir: Path, device="cpu"):
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    state = ckpt.load(run_dir / "checkpoint.pt", map_location=device)
+    env = builders.make_env(cfg.env.id)
+    obs_dim, act_dim = builders.env_dims(env)
+    env.close()
+    normalizer, actor, _ = builders.build_networks(cfg, obs_dim, act_dim, device)
+    normalizer.load_state_dict(state["normalizer"])
+    actor.load_state_dict(state["actor"])
+    return cfg, actor
+
+
+@torch.no_grad()
+def rollout_episodes(env, policy, episodes: int, max_steps: int, deterministic: bool, desc: str):
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    out = []
+    with set_exploration_type(mode):
+        for _ in tqdm(range(episodes), desc=desc):
+            ep = env.rollout(max_steps, policy, break_when_any_done=True)
+            ep.set("action", ep.get("action").clamp(low, high))  # what the env executed
+            out.append(ep)
+    return out
+
+
+def main(argv=None) -> Path:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="a ppo run directory (config.yaml + checkpoint.pt)")
+    p.add_argument("--out", type=Path, default=None, help="demo file (default demos/<env id>.npz)")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--random-episodes", type=int, default=10)
+    p.add_argument("--sampled", action="store_true", help="sample actions (the released code) instead of the mean")
+    p.add_argument("--seed", type=int, default=12345)
+    args = p.parse_args(argv)
+    cfg, actor = load_expert(args.run)
+    env = builders.make_env(cfg.env.id, seed=args.seed)
+    try:
+        episodes = rollout_episodes(env, actor, args.episodes, args.max_steps, not args.sampled, "expert")
+        randoms = rollout_episodes(env, RandomPolicy(env.action_spec), args.random_episodes, args.max_steps,
+                                   False, "random")
+    finally:
+        env.close()
+    random_returns = [float(e.get(("next", "reward")).sum()) for e in randoms]
+    demos = ExpertDemos.from_episodes(
+        episodes, env_id=cfg.env.id, suite=cfg.env.suite, random_returns=random_returns, seed=args.seed,
+        extra={"policy": "mean action" if not args.sampled else "sampled actions", "dropped_episodes": 0,
+               "drop_rule": "none: every rolled-out episode is kept", "source_run": str(args.run)},
+    )
+    out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
+    path = demos.save(out)
+    m = demos.metadata
+    print(f"{path}: {m.num_episodes} episodes, lengths {sorted(set(m.episode_lengths))}, expert return "
+          f"{m.expert_return_mean:.1f} ± {m.expert_return_std:.1f}, random {m.random_return_mean:.1f} "
+          f"± {m.random_return_std:.1f} ({np.round(path.stat().st_size / 1e6, 2)} MB)")
+    return path
+
+
+if __name__ == "__main__":
+    main()

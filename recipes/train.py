@@ -1,0 +1,102 @@
+"""Train any method of the paper from a recipe YAML (Hydra): ``python recipes/train.py method=... env=...``.
+
+Examples::
+
+    python recipes/train.py method=ppo env=hopper                      # an expert on the env reward
+    python recipes/train.py method=maad-ail env=hopper demos=demos/Hopper-v5.npz
+    python recipes/train.py -m method=maad-ail,gaifo seed=0,1,2        # a Hydra multirun sweep
+    python recipes/train.py resume=outputs/<run dir>                   # continue a run
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+os.environ.setdefault("WANDB_MODE", "offline")
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import hydra  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+import builders  # noqa: E402
+from config_check import check_argv_or_exit  # noqa: E402
+from torchrl_maad.trainers import ImitationTrainer, get_method  # noqa: E402
+from torchrl_maad.trainers import checkpoint as ckpt  # noqa: E402
+
+
+def output_directory(cfg: DictConfig) -> Path:
+    if cfg.resume:
+        path = builders.resolve_path(cfg.resume)
+        return path.parent if path.is_file() else path
+    if cfg.output_dir:
+        return Path(cfg.output_dir)
+    return Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+
+
+def run(cfg: DictConfig) -> dict:
+    method = get_method(cfg.method.name)
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    out = output_directory(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    if not method.online:
+        from offline import run_offline
+
+        return run_offline(cfg, method, out, device)
+
+    probe = builders.make_env(cfg.env.id)
+    obs_dim, act_dim = builders.env_dims(probe)
+    demos = builders.load_expert_demos(cfg, probe) if method.needs_demos else None
+    probe.close()
+    normalizer, actor, critic = builders.build_networks(cfg, obs_dim, act_dim, device)
+    adversarial = (
+        builders.build_adversarial(cfg, method, obs_dim, act_dim, normalizer, demos, device)
+        if method.reward == "adversarial"
+        else None
+    )
+    reward, reward_key, reward_state = builders.build_reward(cfg, method, adversarial, demos, normalizer, device)
+    idm_trainer = builders.build_idm_trainer(cfg, obs_dim, act_dim, normalizer, device) if method.needs_idm else None
+    regularizer = builders.build_regularizer(cfg, method, actor, demos, idm_trainer, device) if demos else None
+    ppo = builders.build_ppo(cfg, actor, critic, reward_key)
+    reference = None
+    if demos is not None and demos.metadata.random_return_mean is not None:
+        reference = (demos.metadata.expert_return_mean, demos.metadata.random_return_mean)
+    collector, _ = builders.build_collector(cfg, actor, device)
+    eval_env = builders.make_env(cfg.env.id, seed=cfg.seed + 10_000)
+    logger = builders.build_logger(cfg, out)
+    trainer = ImitationTrainer(
+        method, collector, normalizer, ppo, builders.trainer_config(cfg),
+        reward=reward, reward_key=reward_key, adversarial=adversarial, regularizer=regularizer,
+        eval_env=eval_env, logger=logger, output_dir=out, reference_returns=reference,
+        reward_state=reward_state, progress=cfg.progress,
+    )
+    if cfg.resume:
+        trainer.load_state_dict(ckpt.load(builders.resolve_path(cfg.resume), map_location=device))
+        print(f"resumed {method.name} at {trainer.frames} frames from {cfg.resume}")
+    try:
+        trainer.train()
+    finally:
+        collector.shutdown()
+        eval_env.close()
+    final = {k: v for k, v in __import__("json").loads((out / "final.json").read_text()).items()}
+    norm = final.get("final/normalized_return")
+    print(f"[{method.name} on {cfg.env.id}] {trainer.frames} frames; final return "
+          f"{final['final/return_mean_action']:.1f}" + (f", normalised {norm:.3f}" if norm is not None else "")
+          + f"; outputs in {out}")
+    return final
+
+
+@hydra.main(config_path="configs", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float | None:
+    final = run(cfg)
+    return final.get("final/normalized_return")
+
+
+if __name__ == "__main__":
+    check_argv_or_exit()
+    main()

@@ -1,0 +1,125 @@
+"""Every method end to end on a real MuJoCo env for a tiny budget, through the recipe wiring."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPES = ROOT / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+TINY = [
+    "collector.total_frames=256",
+    "collector.frames_per_batch=128",
+    "collector.num_envs=2",
+    "ppo.epochs=1",
+    "eval.every_frames=128",
+    "eval.episodes=1",
+    "eval.final_episodes=2",
+    "eval.max_steps=40",
+    "checkpoint.every_frames=128",
+    "idm.max_steps=20",
+    "bc.epochs=2",
+    "bco.frames=256",
+    "bco.iterations=1",
+    "logger.backend=csv",
+    "progress=false",
+]
+
+
+@pytest.fixture(scope="module")
+def hopper_demos(tmp_path_factory):
+    """Short random-policy Hopper-v5 episodes in the demo format (stand-ins for an expert)."""
+    from torchrl.envs import DoubleToFloat, GymEnv, StepCounter, TransformedEnv
+
+    from torchrl_maad.data import ExpertDemos
+
+    env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
+    env.append_transform(StepCounter())
+    env.set_seed(0)
+    try:
+        with torch.no_grad():
+            episodes = [env.rollout(60, break_when_any_done=True) for _ in range(4)]
+    finally:
+        env.close()
+    demos = ExpertDemos.from_episodes(episodes, env_id="Hopper-v5", suite="gymnasium", random_returns=[1.0, 3.0])
+    return demos.save(tmp_path_factory.mktemp("demos") / "hopper.npz")
+
+
+def compose_cfg(overrides):
+    with initialize_config_dir(config_dir=str(RECIPES / "configs"), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def run_recipe(method, tmp_path, demos, extra=()):
+    import train
+
+    cfg = compose_cfg([f"method={method}", "env=hopper", f"demos={demos}", f"output_dir={tmp_path}", *TINY, *extra])
+    return train.run(cfg)
+
+
+@pytest.mark.parametrize("method", ["ppo", "maad-ail", "gaifo", "maad-tm", "tmo", "maad-ot", "oto", "gail-bc"])
+def test_online_method_runs_end_to_end(method, tmp_path, hopper_demos):
+    final = run_recipe(method, tmp_path, hopper_demos)
+    assert final["frames"] >= 256
+    assert torch.isfinite(torch.tensor(final["final/return_mean_action"]))
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "config.yaml").exists()
+    assert (tmp_path / "eval.csv").read_text().count("\n") >= 2
+    assert (tmp_path / "learning_curve.png").stat().st_size > 1000
+    if method != "ppo":
+        assert "final/normalized_return" in final
+
+
+@pytest.mark.parametrize("method", ["bc", "bco"])
+def test_offline_method_runs_end_to_end(method, tmp_path, hopper_demos):
+    final = run_recipe(method, tmp_path, hopper_demos)
+    assert "final/normalized_return" in final
+    assert json.loads((tmp_path / "final.json").read_text())["final/return_mean_action"] == final["final/return_mean_action"]
+
+
+def test_resume_continues_counters_and_state(tmp_path, hopper_demos):
+    import train
+
+    from torchrl_maad.trainers import checkpoint as ckpt
+
+    first = tmp_path / "run"
+    run_recipe("maad-ail", first, hopper_demos)
+    state = ckpt.load(first / "checkpoint.pt")
+    assert state["frames"] == 256 and state["iteration"] == 2
+    assert len(state["idm"]["buffer"]["_storage"]["_storage"]["observation"]) > 0 or state["idm"]["buffer"]
+    cfg = compose_cfg([
+        "method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"resume={first}", *TINY,
+        "collector.total_frames=512",
+    ])
+    final = train.run(cfg)
+    resumed = ckpt.load(first / "checkpoint.pt")
+    assert final["frames"] == 512 and resumed["iteration"] == 4
+    assert resumed["idm"]["total_steps"] > state["idm"]["total_steps"]
+    # The normaliser kept its statistics across the restart (count grows, never resets).
+    assert resumed["normalizer"]["count"] == 512
+
+
+def test_unknown_key_is_a_clear_error():
+    out = subprocess.run(
+        [sys.executable, str(RECIPES / "train.py"), "ppo.clip_epsilom=0.1"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert out.returncode == 2
+    assert "unknown config key 'ppo.clip_epsilom'" in out.stderr and "clip_epsilon" in out.stderr
+
+
+def test_unknown_method_is_a_clear_error():
+    out = subprocess.run(
+        [sys.executable, str(RECIPES / "train.py"), "method=maad-xyz"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert out.returncode != 0 and "maad-xyz" in out.stderr and "maad-ail" in out.stderr
+
+
+def test_missing_demos_name_the_fix(tmp_path):
+    with pytest.raises(FileNotFoundError, match="make_demos.py"):
+        run_recipe("maad-ail", tmp_path, tmp_path / "nope.npz")
