@@ -98,8 +98,8 @@ def build_ppo(cfg: DictConfig, actor, critic, reward_key: str) -> PPOParts:
         critic=critic,
         loss=loss,
         advantage=advantage,
-        actor_optimizer=torch.optim.Adam(actor.parameters(), lr=cfg.policy.lr),
-        critic_optimizer=torch.optim.Adam(critic.parameters(), lr=cfg.policy.critic_lr),
+        actor_optimizer=torch.optim.Adam(actor.parameters(), lr=cfg.policy.lr, foreach=True),
+        critic_optimizer=torch.optim.Adam(critic.parameters(), lr=cfg.policy.critic_lr, foreach=True),
     )
 
 
@@ -136,7 +136,9 @@ def build_regularizer(cfg, method: Method, actor, demos: ExpertDemos, idm_traine
             num_samples=r.num_samples,
             weight=r.weight,
         )
-        return RegularizerParts(loss, demos.observations().to(device), "loss_kl_idm", idm_trainer)
+        return RegularizerParts(
+            loss, demos.observations().to(device), "loss_kl_idm", idm_trainer, prepare=loss.annotate_teacher
+        )
     if method.regularizer == "bc":
         from torchrl.objectives import BCLoss
 
@@ -160,7 +162,7 @@ def build_adversarial(cfg, method: Method, obs_dim: int, act_dim: int, normalize
     loss = AdversarialDiscriminatorLoss(
         disc, entropy_coeff=d.entropy_coeff, gp_lambda=d.gp_lambda, gradient_penalty=d.gradient_penalty
     )
-    return AdversarialParts(disc, loss, torch.optim.Adam(disc.parameters(), lr=d.lr), expert.to(device))
+    return AdversarialParts(disc, loss, torch.optim.Adam(disc.parameters(), lr=d.lr, foreach=True), expert.to(device))
 
 
 def build_reward(cfg, method: Method, adversarial, demos, normalizer, device):

@@ -9,6 +9,7 @@ Examples::
 """
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -24,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import builders  # noqa: E402
 from config_check import check_argv_or_exit  # noqa: E402
+from torchrl_maad import speedups  # noqa: E402
 from torchrl_maad.trainers import ImitationTrainer, get_method  # noqa: E402
 from torchrl_maad.trainers import checkpoint as ckpt  # noqa: E402
 
@@ -37,18 +39,10 @@ def output_directory(cfg: DictConfig) -> Path:
     return Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
 
 
-def run(cfg: DictConfig) -> dict:
+def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple[ImitationTrainer, list]:
+    """Everything an online recipe needs, wired; returns the trainer and what to close afterwards."""
     method = get_method(cfg.method.name)
-    torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
-    out = output_directory(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    if not method.online:
-        from offline import run_offline
-
-        return run_offline(cfg, method, out, device)
-
     probe = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(probe)
     demos = builders.load_expert_demos(cfg, probe) if method.needs_demos else None
@@ -67,27 +61,47 @@ def run(cfg: DictConfig) -> dict:
     if demos is not None and demos.metadata.random_return_mean is not None:
         reference = (demos.metadata.expert_return_mean, demos.metadata.random_return_mean)
     collector, _ = builders.build_collector(cfg, actor, device)
-    eval_env = builders.make_env(cfg.env.id, seed=cfg.seed + 10_000)
-    logger = builders.build_logger(cfg, out)
+    eval_env = builders.make_env(cfg.env.id, num_envs=cfg.eval.num_envs, seed=cfg.seed + 10_000) if evaluate else None
     trainer = ImitationTrainer(
         method, collector, normalizer, ppo, builders.trainer_config(cfg),
         reward=reward, reward_key=reward_key, adversarial=adversarial, regularizer=regularizer,
-        eval_env=eval_env, logger=logger, output_dir=out, reference_returns=reference,
-        reward_state=reward_state, progress=cfg.progress,
+        eval_env=eval_env, logger=builders.build_logger(cfg, out), output_dir=out, reference_returns=reference,
+        reward_state=reward_state, progress=cfg.progress, title=f"{method.name} on {cfg.env.id} (seed {cfg.seed})",
     )
-    if cfg.resume:
-        trainer.load_state_dict(ckpt.load(builders.resolve_path(cfg.resume), map_location=device))
-        print(f"resumed {method.name} at {trainer.frames} frames from {cfg.resume}")
-    try:
-        trainer.train()
-    finally:
-        collector.shutdown()
-        eval_env.close()
-    final = {k: v for k, v in __import__("json").loads((out / "final.json").read_text()).items()}
+    closers = [collector.shutdown] + ([eval_env.close] if eval_env is not None else [])
+    return trainer, closers
+
+
+def run(cfg: DictConfig) -> dict:
+    method = get_method(cfg.method.name)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.num_threads)
+    if cfg.speedups:
+        speedups.enable()
+    out = output_directory(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    if not method.online:
+        from offline import run_offline
+
+        final = run_offline(cfg, method, out, torch.device(cfg.device))
+    else:
+        trainer, closers = build_trainer(cfg, out)
+        if cfg.resume:
+            trainer.load_state_dict(ckpt.load(builders.resolve_path(cfg.resume), map_location=cfg.device))
+            print(f"resumed {method.name} at {trainer.frames} frames from {cfg.resume}")
+        try:
+            trainer.train()
+        finally:
+            for close in closers:
+                close()
+        final = json.loads((out / "final.json").read_text())
     norm = final.get("final/normalized_return")
-    print(f"[{method.name} on {cfg.env.id}] {trainer.frames} frames; final return "
-          f"{final['final/return_mean_action']:.1f}" + (f", normalised {norm:.3f}" if norm is not None else "")
-          + f"; outputs in {out}")
+    print(
+        f"[{method.name} on {cfg.env.id}] {final['frames']} frames; final return "
+        f"{final['final/return_mean_action']:.1f}" + (f", normalised {norm:.3f}" if norm is not None else "")
+        + f"; outputs in {out}"
+    )
     return final
 
 

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
         collector.shutdown()
         env.close()
     data = torch.cat(batches).reshape(-1)
-    n_train = int(0.85 * data.numel())
+    n_train = int(0.85 * data.batch_size.numel())
     train, heldout = data[:n_train], data[n_train:]
 
     norm = RunningObservationNorm(obs_dim)

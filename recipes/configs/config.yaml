@@ -13,6 +13,8 @@ output_dir: null       # null: Hydra's run directory (outputs/<experiment>/<date
 demos: ${env.demos}    # expert demo file (torchrl_maad.data format); unused by `ppo`
 experiment: ${method.name}_${env.id}_s${seed}
 progress: true
+speedups: true         # torchrl_maad.speedups: skip a per-call file-system search in tensordict
+num_threads: 1         # torch intra-op threads (small MLPs: 1 is fastest, and runs can share cores)
 
 collector:
   total_frames: 1_000_000     # env interactions, all envs together
@@ -93,6 +95,7 @@ bco:
 eval:
   every_frames: 50_000
   episodes: 10
+  num_envs: 10                # eval episodes run side by side in one vectorised env
   final_episodes: 50
   max_steps: 1000
 

@@ -244,3 +244,32 @@ class TestTanhPolicy:
         assert actor.module[0].module[3].state_independent_scale.grad is not None
         with pytest.raises(ValueError, match="estimator='mc'"):
             KLToInverseModelLoss(actor, idm, estimator="analytic")(td)
+
+
+class TestAnnotatedTeacher:
+    @pytest.mark.parametrize("kwargs", [{}, {"num_components": 2}])
+    def test_annotated_teacher_gives_the_same_loss_and_gradients(self, kwargs):
+        actor, idm, td = make_actor(), make_idm(**kwargs), expert_batch()
+        loss = KLToInverseModelLoss(actor, idm)
+        annotated = loss.annotate_teacher(td)
+        assert all(k in annotated.keys() for k in idm.dist_params_keys)
+        assert set(td.keys()) < set(annotated.keys())  # the input is not modified
+        torch.manual_seed(1)
+        plain = loss(td)["loss_kl_idm"]
+        plain.backward()
+        grads = [p.grad.clone() for p in actor.parameters()]
+        actor.zero_grad()
+        torch.manual_seed(1)
+        cached = loss(annotated[:])["loss_kl_idm"]
+        cached.backward()
+        torch.testing.assert_close(cached, plain)
+        for g, p in zip(grads, actor.parameters()):
+            torch.testing.assert_close(p.grad, g)
+        assert all(p.grad is None for p in idm.parameters())
+
+    def test_annotation_skips_the_inverse_model(self, monkeypatch):
+        actor, idm, td = make_actor(), make_idm(), expert_batch()
+        loss = KLToInverseModelLoss(actor, idm)
+        annotated = loss.annotate_teacher(td)
+        monkeypatch.setattr(idm.module[0], "forward", lambda *a, **k: (_ for _ in ()).throw(AssertionError("ran")))
+        assert torch.isfinite(loss(annotated[:16])["loss_kl_idm"])

@@ -20,6 +20,7 @@ TINY = [
     "eval.every_frames=128",
     "eval.episodes=1",
     "eval.final_episodes=2",
+    "eval.num_envs=2",
     "eval.max_steps=40",
     "checkpoint.every_frames=128",
     "idm.max_steps=20",

@@ -80,6 +80,11 @@ class KLToInverseModelLoss(LossModule):
             Defaults to ``1e-4``.
         reduction (str): ``"mean"``, ``"sum"`` or ``"none"`` over transitions. Defaults to ``"mean"``.
 
+    **Amortising the teacher.** The IDM does not change while the policy is optimised, so its
+    distribution parameters on the expert set can be computed once per iteration with
+    :meth:`annotate_teacher`; :meth:`forward` then rebuilds the IDM distribution from those
+    entries instead of running the IDM at every minibatch (same result, less work).
+
     Outputs: ``loss_kl_idm`` (differentiable) and, detached, ``kl_idm`` (the mean KL estimate,
     without ``coef`` and ``w``) and ``kl_idm_weight`` (``w``). Summing every ``loss_*`` entry of this
     loss and of :class:`~torchrl.objectives.ClipPPOLoss` gives MAAD's policy objective.
@@ -182,7 +187,32 @@ class KLToInverseModelLoss(LossModule):
         inputs.set(self.actor_network.in_keys[0], obs)
         inputs.set(idm.observation_key, obs)
         inputs.set(idm.next_observation_key, next_obs)
+        for key in idm.dist_params_keys:
+            value = tensordict.get(key, None)
+            if value is not None:
+                inputs.set(key, value)
         return inputs
+
+    @torch.no_grad()
+    def annotate_teacher(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A shallow copy of ``tensordict`` carrying the IDM's distribution parameters.
+
+        Call it after each IDM update on the expert set; minibatches indexed from the result
+        skip the IDM forward pass in :meth:`forward`.
+        """
+        inputs = self._module_inputs(tensordict.exclude(*self.inverse_model.dist_params_keys))
+        params = self.inverse_model.module[0](inputs)
+        out = tensordict.copy()
+        for key in self.inverse_model.dist_params_keys:
+            out.set(key, params.get(key))
+        return out
+
+    def _teacher(self, inputs: TensorDictBase) -> D.Distribution:
+        idm = self.inverse_model
+        with torch.no_grad():
+            if all(key in inputs.keys() for key in idm.dist_params_keys):
+                return idm.build_dist_from_params(inputs)
+            return idm.get_dist(inputs)
 
     def _use_analytic(self, p_idm: D.Distribution, pi: D.Distribution) -> bool:
         closed_form = _is_diagonal_gaussian(p_idm) and _is_diagonal_gaussian(pi)
@@ -218,8 +248,7 @@ class KLToInverseModelLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         inputs = self._module_inputs(tensordict)
-        with torch.no_grad():
-            p_idm = self.inverse_model.get_dist(inputs)
+        p_idm = self._teacher(inputs)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             pi = self.actor_network.get_dist(inputs)
         kl = self._kl(p_idm, pi)

@@ -78,6 +78,8 @@ class RegularizerParts:
     expert_data: TensorDictBase
     loss_key: str
     idm_trainer: InverseDynamicsTrainer | None = None
+    prepare: Callable[[TensorDictBase], TensorDictBase] | None = None
+    """Run on ``expert_data`` once per iteration, after the IDM update (e.g. caching the teacher)."""
 
 
 @dataclass
@@ -88,6 +90,18 @@ class History:
     mean_action_return: list[float] = field(default_factory=list)
     sampled_return: list[float] = field(default_factory=list)
     normalized_return: list[float] = field(default_factory=list)
+
+
+class _Clock:
+    """Writes the seconds since the previous lap into ``logs[name]``."""
+
+    def __init__(self, logs: dict) -> None:
+        self.logs, self.last = logs, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.logs[name] = now - self.last
+        self.last = now
 
 
 class ImitationTrainer:
@@ -113,6 +127,7 @@ class ImitationTrainer:
         reward_state (callable pair, optional): ``(get_state, set_state)`` of a stateful reward
             (pending episode tails, frozen scales) for checkpoints.
         progress (bool): show a tqdm bar. Defaults to ``True``.
+        title (str, optional): the learning-curve title. Defaults to the method name.
     """
 
     def __init__(
@@ -133,8 +148,10 @@ class ImitationTrainer:
         reference_returns: tuple[float, float] | None = None,
         reward_state: tuple[Callable[[], dict], Callable[[dict], None]] | None = None,
         progress: bool = True,
+        title: str | None = None,
     ) -> None:
         self.method = method
+        self.title = title or method.name
         self.collector = collector
         self.normalizer = normalizer
         self.ppo = ppo
@@ -155,15 +172,21 @@ class ImitationTrainer:
         self._next_eval = config.eval_every_frames
         self._next_checkpoint = config.checkpoint_every_frames
         self._base_lr = [g["lr"] for g in ppo.actor_optimizer.param_groups]
+        self._regularizer_data = regularizer.expert_data if regularizer is not None else None
 
     # ------------------------------------------------------------------ the loop
     def train(self) -> History:
         bar = tqdm(total=self.config.total_frames, initial=self.frames, unit="frames", disable=not self.progress,
                    dynamic_ncols=True, desc=self.method.name)
+        if self.frames == 0 and self.eval_env is not None:
+            self._log(self.evaluate(self.config.eval_episodes))  # the starting point of the curve
         start, start_frames = time.perf_counter(), self.frames
+        collect_start = start
         try:
             for batch in self.collector:
+                collect_time = time.perf_counter() - collect_start
                 logs = self._iteration(batch)
+                logs["time/collect"] = collect_time
                 fps = (self.frames - start_frames) / max(time.perf_counter() - start, 1e-9)
                 logs["time/fps"] = fps
                 self._maybe_evaluate(logs)
@@ -175,6 +198,7 @@ class ImitationTrainer:
                     self._next_checkpoint += self.config.checkpoint_every_frames
                 if self.frames >= self.config.total_frames:
                     break
+                collect_start = time.perf_counter()
         except BaseException:
             # Keep what was learned: a crash or Ctrl-C leaves a resumable checkpoint behind.
             self.save_checkpoint()
@@ -189,21 +213,30 @@ class ImitationTrainer:
         self.iteration += 1
         self.frames += batch.batch_size.numel()
         logs = self._episode_stats(batch)
+        clock = _Clock(logs)
         self.normalizer.update(batch.get("observation"))
         if self.regularizer is not None and self.regularizer.idm_trainer is not None:
             idm = self.regularizer.idm_trainer
             idm.extend(batch)
             logs.update(idm.train().to_dict("idm/"))
+            clock.lap("time/idm")
+        if self.regularizer is not None:
+            prepare = self.regularizer.prepare
+            data = self.regularizer.expert_data
+            self._regularizer_data = data if prepare is None else prepare(data)
         agent_batch = batch
         if self.reward is not None:
             with torch.no_grad():
                 batch = self.reward(batch)
+            clock.lap("time/reward")
         if batch.batch_size.numel() > 0:
             logs["train/surrogate_reward"] = batch.get(("next", self.reward_key)).float().mean().item()
             logs.update(self._ppo_update(batch))
+            clock.lap("time/ppo")
         logs["train/ppo_frames"] = batch.batch_size.numel()
         if self.adversarial is not None:
             logs.update(self._discriminator_update(agent_batch))
+            clock.lap("time/discriminator")
         return logs
 
     # ------------------------------------------------------------------ PPO
@@ -222,7 +255,7 @@ class ImitationTrainer:
         for _ in range(cfg.ppo_epochs):
             with torch.no_grad():
                 batch = ppo.advantage(batch)
-            flat = batch.reshape(-1)
+            flat = batch.reshape(-1).select(*self._ppo_keys(batch), strict=False)
             if cfg.standardize_advantage:
                 adv = flat.get("advantage")
                 flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
@@ -233,8 +266,13 @@ class ImitationTrainer:
                 count += 1
         return {f"ppo/{k}": v / count for k, v in sums.items()}
 
+    def _ppo_keys(self, batch: TensorDictBase) -> list:
+        # Only what ClipPPOLoss reads: indexing fewer entries per minibatch is cheaper.
+        keys = {*self.ppo.loss.in_keys, "advantage", "value_target", "state_value"}
+        return [k for k in keys if k in batch.keys(include_nested=True)]
+
     def _regularizer_batch(self, size: int | None) -> TensorDictBase:
-        data = self.regularizer.expert_data
+        data = self._regularizer_data
         if size is None or size >= data.batch_size.numel():
             return data
         return data[torch.randint(data.batch_size.numel(), (size,), device=data.device)]
@@ -343,7 +381,7 @@ class ImitationTrainer:
         rows = ["frames,return_mean_action,return_sampled,normalized_return"]
         rows += [f"{f},{m},{s},{n}" for f, m, s, n in zip(h.frames, h.mean_action_return, h.sampled_return, h.normalized_return)]
         (self.output_dir / "eval.csv").write_text("\n".join(rows) + "\n")
-        plot_learning_curve(h, self.output_dir / "learning_curve.png", title=self.method.name,
+        plot_learning_curve(h, self.output_dir / "learning_curve.png", title=self.title,
                             reference_returns=self.reference_returns)
 
     def _log(self, logs: dict[str, float]) -> None:
