@@ -124,3 +124,27 @@ def test_unknown_method_is_a_clear_error():
 def test_missing_demos_name_the_fix(tmp_path):
     with pytest.raises(FileNotFoundError, match="make_demos.py"):
         run_recipe("maad-ail", tmp_path, tmp_path / "nope.npz")
+
+
+@pytest.mark.parametrize("backend", ["wandb", "tensorboard"])
+def test_loggers_work_offline(backend, tmp_path, hopper_demos, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    run_recipe("ppo", tmp_path, hopper_demos, extra=[f"logger.backend={backend}", "collector.total_frames=128"])
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    if backend == "wandb":
+        assert any(p.suffix == ".wandb" for p in files), files  # an offline run `wandb sync` can upload
+    else:
+        assert any("tfevents" in p.name for p in files), files
+
+
+def test_multirun_sweep(tmp_path, hopper_demos):
+    out = subprocess.run(
+        [sys.executable, str(RECIPES / "train.py"), "-m", "method=ppo", "seed=0,1", f"demos={hopper_demos}",
+         *[o for o in TINY if not o.startswith("collector.total_frames")], "collector.total_frames=128",
+         f"hydra.sweep.dir={tmp_path}"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    runs = sorted(p.parent for p in tmp_path.rglob("final.json"))
+    assert len(runs) == 2, runs
