@@ -148,3 +148,25 @@ def test_multirun_sweep(tmp_path, hopper_demos):
     assert out.returncode == 0, out.stderr[-2000:]
     runs = sorted(p.parent for p in tmp_path.rglob("final.json"))
     assert len(runs) == 2, runs
+
+
+def test_surrogate_returns_carry_across_batches():
+    from tensordict import TensorDict
+
+    from torchrl_maad.trainers import ImitationTrainer, TrainerConfig, get_method
+
+    trainer = ImitationTrainer.__new__(ImitationTrainer)
+    trainer.reward_key, trainer._surrogate_carry = "r", None
+
+    def batch(rewards, dones):
+        r = torch.tensor(rewards, dtype=torch.float32)
+        return TensorDict({"next": {"r": r.unsqueeze(-1), "done": torch.tensor(dones).unsqueeze(-1)}}, list(r.shape))
+
+    # Two envs; env 0 ends an episode at t=1 of the first batch and another at t=0 of the second.
+    first = trainer._surrogate_returns(batch([[1.0, 2.0, 3.0], [1.0, 1.0, 1.0]], [[False, True, False], [False, False, False]]))
+    assert first == [3.0]
+    second = trainer._surrogate_returns(batch([[4.0, 0.0, 0.0], [1.0, 1.0, 1.0]], [[True, False, False], [False, False, True]]))
+    assert second == [7.0, 6.0]
+    # A flat batch of whole episodes needs no carry.
+    assert trainer._surrogate_returns(batch([1.0, 1.0, 2.0], [False, True, True])) == [2.0, 2.0]
+    assert TrainerConfig(total_frames=1).ppo_epochs > 0 and get_method("ppo").reward == "env"

@@ -173,6 +173,7 @@ class ImitationTrainer:
         self._next_checkpoint = config.checkpoint_every_frames
         self._base_lr = [g["lr"] for g in ppo.actor_optimizer.param_groups]
         self._regularizer_data = regularizer.expert_data if regularizer is not None else None
+        self._surrogate_carry: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ the loop
     def train(self) -> History:
@@ -231,6 +232,9 @@ class ImitationTrainer:
             clock.lap("time/reward")
         if batch.batch_size.numel() > 0:
             logs["train/surrogate_reward"] = batch.get(("next", self.reward_key)).float().mean().item()
+            surrogate = self._surrogate_returns(batch)
+            if surrogate:
+                logs["train/surrogate_return"] = float(np.mean(surrogate))
             logs.update(self._ppo_update(batch))
             clock.lap("time/ppo")
         logs["train/ppo_frames"] = batch.batch_size.numel()
@@ -332,6 +336,32 @@ class ImitationTrainer:
         if "step_count" in batch.get("next").keys():
             logs["train/episode_length"] = batch.get(("next", "step_count"))[done].float().mean().item()
         return logs
+
+    def _surrogate_returns(self, batch: TensorDictBase) -> list[float]:
+        """Returns, under the surrogate reward, of the episodes that end in ``batch``.
+
+        Per-env running sums are carried across batches of the same ``[N, T]`` layout (flat
+        batches of whole episodes need none), like ``RewardSum`` does for the env reward.
+        """
+        rows = batch if batch.ndim == 2 else batch.unsqueeze(0)
+        reward = rows.get(("next", self.reward_key)).reshape(*rows.shape, -1).sum(-1)
+        done = rows.get(("next", "done")).reshape(*rows.shape, -1).any(-1)
+        carry = self._surrogate_carry
+        if batch.ndim != 2 or carry is None or carry.shape[0] != rows.shape[0]:
+            carry = torch.zeros(rows.shape[0], device=reward.device)
+        finished = []
+        for i in range(rows.shape[0]):
+            total = carry[i].item()
+            ends = done[i].nonzero().squeeze(-1).tolist()
+            cums = reward[i].cumsum(0)
+            previous = 0.0
+            for end in ends:
+                value = cums[end].item()
+                finished.append(total + value - previous)
+                total, previous = 0.0, value
+            carry[i] = total + cums[-1].item() - previous
+        self._surrogate_carry = carry if batch.ndim == 2 else None
+        return finished
 
     def _maybe_evaluate(self, logs: dict) -> None:
         if self.eval_env is None or self.frames < self._next_eval:
