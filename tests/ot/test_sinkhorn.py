@@ -373,3 +373,22 @@ def test_ot_rewards_errors(agent, experts, kwargs, match):
 def test_docstring_examples():
     result = doctest.testmod(sinkhorn_module, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_padded_agent_episodes_match_pot_on_the_truncated_episodes():
+    import ot as pot
+
+    g = torch.Generator().manual_seed(3)
+    agent = torch.randn(3, 40, 5, generator=g, dtype=torch.float64)
+    experts = torch.randn(2, 30, 5, generator=g, dtype=torch.float64)
+    lengths = [40, 17, 25]
+    from torchrl_maad.ot import cost_matrix, ot_rewards
+
+    got = ot_rewards(agent, experts, agent_lengths=lengths)
+    for k, n in enumerate(lengths):
+        for e in range(2):
+            cost = cost_matrix(agent[k, :n], experts[e]).numpy()
+            plan = pot.sinkhorn(np.full(n, 1 / n), np.full(30, 1 / 30), cost, 0.01, numItermax=100, stopThr=0)
+            expected = -(plan * cost).sum(-1)
+            np.testing.assert_allclose(got[k, e, :n].numpy(), expected, atol=1e-9)
+            assert torch.all(got[k, e, n:] == 0)

@@ -155,6 +155,16 @@ class _Solution(NamedTuple):
         return torch.bmm(self.right.unsqueeze(-2), weighted.mT).squeeze(-2).mul_(self.left)
 
 
+def _initial_u(a: Tensor) -> Tensor:
+    """POT's start ``u = 1/n``, restricted to the support of ``a``.
+
+    Rows of zero mass (padding) start at 0, so a padded problem follows exactly the iterates of
+    the unpadded one; without zeros this is POT's initialisation.
+    """
+    support = a > 0
+    return support.to(a.dtype) / support.sum(-1, keepdim=True).to(a.dtype)
+
+
 def _standard_iterations(
     cost: Tensor, cost_min: Tensor, reg: float, num_iters: int, a: Tensor, b: Tensor
 ) -> _Solution:
@@ -162,7 +172,7 @@ def _standard_iterations(
     nb, n, m = cost.shape
     # Row-vector layout, buffers allocated once: each update is one [B, 1, .] x [B, ., .]
     # product and one division, written in place.
-    u = torch.full((nb, 1, n), 1.0 / n, dtype=cost.dtype, device=cost.device)
+    u = _initial_u(a).unsqueeze(-2)
     v = torch.full((nb, 1, m), 1.0 / m, dtype=cost.dtype, device=cost.device)
     ktu = torch.empty_like(v)
     kv = torch.empty_like(u)
@@ -184,7 +194,7 @@ def _log_iterations(cost: Tensor, reg: float, num_iters: int, a: Tensor, b: Tens
     nb, n, m = cost.shape
     scaled = cost / -reg
     log_a, log_b = a.log(), b.log()  # zero mass -> -inf, which logsumexp handles
-    log_u = torch.full((nb, n), -math.log(n), dtype=cost.dtype, device=cost.device)
+    log_u = _initial_u(a).log()
     log_v = torch.full((nb, m), -math.log(m), dtype=cost.dtype, device=cost.device)
     for _ in range(num_iters):
         log_v = log_b - torch.logsumexp(scaled + log_u.unsqueeze(-1), dim=-2)
