@@ -170,3 +170,41 @@ def test_surrogate_returns_carry_across_batches():
     # A flat batch of whole episodes needs no carry.
     assert trainer._surrogate_returns(batch([1.0, 1.0, 2.0], [False, True, True])) == [2.0, 2.0]
     assert TrainerConfig(total_frames=1).ppo_epochs > 0 and get_method("ppo").reward == "env"
+
+
+def test_killed_run_resumes_from_its_last_checkpoint(tmp_path, hopper_demos):
+    import signal
+    import time
+
+    from torchrl_maad.trainers import checkpoint as ckpt
+
+    run_dir = tmp_path / "run"
+    args = [sys.executable, str(RECIPES / "train.py"), "method=maad-ail", "env=hopper", f"demos={hopper_demos}",
+            f"output_dir={run_dir}", *[o for o in TINY if not o.startswith("collector.total_frames")],
+            "collector.total_frames=1_000_000"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            path = run_dir / "checkpoint.pt"
+            if path.exists() and ckpt.load(path)["frames"] >= 256:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("no checkpoint appeared")
+    finally:
+        proc.send_signal(signal.SIGKILL)  # no chance to save anything: only periodic checkpoints survive
+        proc.wait(timeout=30)
+    saved = ckpt.load(run_dir / "checkpoint.pt")
+    resumed = subprocess.run(
+        [*args[:2], "method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"resume={run_dir}",
+         *[o for o in TINY if not o.startswith("collector.total_frames")],
+         f"collector.total_frames={saved['frames'] + 256}"],
+        capture_output=True, text=True, timeout=180,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"resumed maad-ail at {saved['frames']} frames" in resumed.stdout
+    final = ckpt.load(run_dir / "checkpoint.pt")
+    assert final["frames"] == saved["frames"] + 256
+    assert final["iteration"] == saved["iteration"] + 2
+    assert final["normalizer"]["count"] == saved["normalizer"]["count"] + 256
