@@ -53,6 +53,25 @@ def rollout_episodes(env, policy, episodes: int, max_steps: int, deterministic: 
     return out
 
 
+def export_policy(run_dir: Path, path: Path, demos: ExpertDemos) -> Path:
+    """The expert's weights, its normaliser and the network settings: a small, self-contained file."""
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    state = ckpt.load(run_dir / "checkpoint.pt")
+    m = demos.metadata
+    return ckpt.save_atomic(
+        {
+            "env_id": cfg.env.id,
+            "policy": OmegaConf.to_container(cfg.policy, resolve=True),
+            "actor": state["actor"],
+            "normalizer": state["normalizer"],
+            "frames": state["frames"],
+            "expert_return_mean": m.expert_return_mean,
+            "expert_return_std": m.expert_return_std,
+        },
+        path,
+    )
+
+
 def main(argv=None) -> Path:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="a ppo run directory (config.yaml + checkpoint.pt)")
@@ -63,6 +82,7 @@ def main(argv=None) -> Path:
     p.add_argument("--sampled", action="store_true", help="sample actions (the released code) instead of the mean")
     p.add_argument("--seed", type=int, default=12345)
     args = p.parse_args(argv)
+    torch.manual_seed(args.seed)
     cfg, actor = load_expert(args.run)
     env = builders.make_env(cfg.env.id, seed=args.seed)
     try:
@@ -79,6 +99,7 @@ def main(argv=None) -> Path:
     )
     out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
     path = demos.save(out)
+    export_policy(args.run, path.with_name(f"{cfg.env.id}.expert.pt"), demos)
     m = demos.metadata
     print(f"{path}: {m.num_episodes} episodes, lengths {sorted(set(m.episode_lengths))}, expert return "
           f"{m.expert_return_mean:.1f} ± {m.expert_return_std:.1f}, random {m.random_return_mean:.1f} "

@@ -1,0 +1,51 @@
+"""Every demo file shipped in demos/ loads through the validating loader and matches its env."""
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_maad.data import load_demos
+from torchrl_maad.envs import make_env
+from torchrl_maad.modules import RunningObservationNorm, make_gaussian_actor
+from torchrl_maad.trainers import checkpoint as ckpt
+
+DEMOS = sorted((Path(__file__).resolve().parents[2] / "demos").glob("*.npz"))
+
+
+def test_there_are_committed_demos():
+    assert DEMOS, "demos/ should ship at least the quickstart's demo file"
+
+
+@pytest.mark.parametrize("path", DEMOS, ids=[p.stem for p in DEMOS])
+def test_committed_demo_file(path):
+    env = make_env(path.stem)
+    try:
+        demos = load_demos(path, env=env)  # validates every field and the env's shapes
+    finally:
+        env.close()
+    m = demos.metadata
+    assert m.env_id == path.stem and m.suite in ("gymnasium", "dm_control")
+    assert m.num_episodes == 16 and max(m.episode_lengths) <= 1000
+    assert m.random_episodes is not None and m.random_episodes >= 10
+    assert m.expert_return_mean > m.random_return_mean
+    assert m.library_version and m.created and "drop_rule" in m.extra
+    torch.testing.assert_close(demos.episode_returns().mean(), torch.tensor(m.expert_return_mean), rtol=1e-4, atol=1e-2)
+
+
+@pytest.mark.parametrize("path", DEMOS, ids=[p.stem for p in DEMOS])
+def test_committed_expert_policy_loads(path):
+    policy_file = path.with_name(f"{path.stem}.expert.pt")
+    if not policy_file.exists():
+        pytest.skip("no expert checkpoint shipped for this env")
+    state = ckpt.load(policy_file)
+    demos = load_demos(path)
+    obs_dim, act_dim = demos.metadata.observation_shape[0], demos.metadata.action_shape[0]
+    norm = RunningObservationNorm(obs_dim)
+    norm.load_state_dict(state["normalizer"])
+    p = state["policy"]
+    actor = make_gaussian_actor(obs_dim, act_dim, num_cells=p["num_cells"], layer_norm=p["layer_norm"],
+                                init_std=p["init_std"], normalizer=norm)
+    actor.load_state_dict(state["actor"])
+    with torch.no_grad():
+        out = actor.get_dist(demos.observations()[:8]).mean
+    assert out.shape == (8, act_dim) and torch.isfinite(out).all()
