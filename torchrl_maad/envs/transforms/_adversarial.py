@@ -1,8 +1,7 @@
 """The adversarial-imitation reward r = -log(1 - D(s, s')), as a TorchRL transform."""
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -13,19 +12,9 @@ from torch import nn
 from torchrl.data.tensor_specs import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from torchrl_maad.envs.transforms._utils import eval_mode
+
 __all__ = ["AdversarialRewardTransform"]
-
-
-@contextmanager
-def _eval_mode(module: nn.Module) -> Iterator[None]:
-    """Puts every submodule in eval mode and restores each one's own flag afterwards."""
-    modes = [(sub, sub.training) for sub in module.modules()]
-    module.eval()
-    try:
-        yield
-    finally:
-        for sub, mode in modes:
-            sub.training = mode
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -125,7 +114,7 @@ class AdversarialRewardTransform(Transform):
         return next_tensordict
 
     def _reward(self, inputs: TensorDictBase) -> torch.Tensor:
-        with torch.no_grad(), _eval_mode(self.discriminator):
+        with torch.no_grad(), eval_mode(self.discriminator):
             logits = self.discriminator(inputs).get(self.discriminator.out_keys[0])
         return (self.scale * F.softplus(logits)).to(torch.float32)
 

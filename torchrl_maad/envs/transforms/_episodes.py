@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from typing import Literal
 
 import torch
@@ -19,6 +18,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
+
+from torchrl_maad.envs.transforms._utils import eval_mode
 
 __all__ = ["EpisodeRewardTransform"]
 
@@ -32,21 +33,6 @@ def _as_tuple(key: NestedKey) -> tuple[str, ...]:
 
 def _has(td: TensorDictBase, key: NestedKey) -> bool:
     return td.get(key, None) is not None
-
-
-@contextmanager
-def _eval_mode(module: nn.Module | None) -> Iterator[None]:
-    """Eval mode for every submodule, each one's own flag restored afterwards."""
-    if module is None:
-        yield
-        return
-    modes = [(sub, sub.training) for sub in module.modules()]
-    module.eval()
-    try:
-        yield
-    finally:
-        for sub, mode in modes:
-            sub.training = mode
 
 
 class EpisodeRewardTransform(Transform):
@@ -452,7 +438,7 @@ class _DemoFeatures:
         params = [] if self.feature_module is None else list(self.feature_module.parameters())
         dtype = next((p.dtype for p in params if p.is_floating_point()), torch.float32)
         x = states.to(device=device, dtype=dtype)
-        with _eval_mode(self.feature_module):
+        with eval_mode(self.feature_module):
             if self.normalizer is not None:
                 x = self.normalizer(x)
             if self.feature_module is not None:
