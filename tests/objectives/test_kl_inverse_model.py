@@ -273,3 +273,22 @@ class TestAnnotatedTeacher:
         annotated = loss.annotate_teacher(td)
         monkeypatch.setattr(idm.module[0], "forward", lambda *a, **k: (_ for _ in ()).throw(AssertionError("ran")))
         assert torch.isfinite(loss(annotated[:16])["loss_kl_idm"])
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"estimator": "mc", "num_samples": 3}, {"weight": "policy_variance"}])
+def test_tensor_fast_path_equals_the_tensordict_path(kwargs):
+    actor, idm, td = make_actor(), make_idm(), expert_batch()
+    fast = KLToInverseModelLoss(actor, idm, **kwargs)
+    slow = KLToInverseModelLoss(actor, idm, **kwargs)
+    slow._fast_policy = None
+    assert fast._fast_policy is not None
+    results = []
+    for loss in (fast, slow):
+        actor.zero_grad()
+        torch.manual_seed(5)
+        out = loss(td)
+        out["loss_kl_idm"].backward()
+        results.append((out["loss_kl_idm"].detach(), [p.grad.clone() for p in actor.parameters()]))
+    torch.testing.assert_close(results[0][0], results[1][0])
+    for a, b in zip(results[0][1], results[1][1]):
+        torch.testing.assert_close(a, b)

@@ -11,7 +11,8 @@ class RunningObservationNorm(nn.Module):
     MAAD standardises every network input (policy, value, discriminator, inverse dynamics model) and
     the expert states with *one* set of statistics. Create one instance in the training loop, hand
     the same object to every module that reads states, and call :meth:`update` on agent batches
-    only. The statistics are merged exactly (Chan et al.'s parallel variance) in float64, so the
+    only. Change the statistics only through :meth:`update` or ``load_state_dict`` (the cast
+    copies used by :meth:`forward` are refreshed then). The statistics are merged exactly (Chan et al.'s parallel variance) in float64, so the
     result does not depend on how the data was split into batches.
 
     Args:
@@ -50,6 +51,7 @@ class RunningObservationNorm(nn.Module):
         self.register_buffer("count", torch.zeros((), dtype=torch.float64, device=device))
         self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64, device=device))
         self.register_buffer("m2", torch.zeros(shape, dtype=torch.float64, device=device))
+        self._cache: tuple | None = None  # (dtype, device, loc, scale), dropped when stats change
 
     @property
     def loc(self) -> torch.Tensor:
@@ -77,10 +79,28 @@ class RunningObservationNorm(nn.Module):
         self.mean += delta * (n / total)
         self.m2 += batch_m2 + delta**2 * (self.count * n / total)
         self.count.copy_(total)
+        self._cache = None
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self._cache = None
+        super()._load_from_state_dict(*args, **kwargs)
+
+    def _apply(self, fn, recurse=True):
+        self._cache = None
+        return super()._apply(fn, recurse)
+
+    def _loc_scale(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # Every network normalises its inputs at every call; the statistics only change in
+        # update() / load_state_dict() / .to(), so their cast copies are kept until then.
+        cache = self._cache
+        if cache is None or cache[0] != like.dtype or cache[1] != like.device:
+            loc = self.loc.to(like.device, like.dtype)
+            scale = self.scale.to(like.device, like.dtype)
+            cache = self._cache = (like.dtype, like.device, loc, scale)
+        return cache[2], cache[3]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        loc = self.loc.to(x.dtype)
-        scale = self.scale.to(x.dtype)
+        loc, scale = self._loc_scale(x)
         return ((x - loc) / scale).clamp(-self.clip, self.clip)
 
     def extra_repr(self) -> str:

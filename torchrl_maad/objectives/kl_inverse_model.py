@@ -6,7 +6,12 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
+from tensordict.nn import (
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictModule,
+    dispatch,
+)
 from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.modules import TanhNormal
@@ -21,6 +26,22 @@ _WEIGHTS = ("none", "policy_variance")
 
 def _is_diagonal_gaussian(dist: D.Distribution) -> bool:
     return isinstance(dist, D.Independent) and type(dist.base_dist) is D.Normal
+
+
+def _tensor_path(module) -> tuple[TensorDictModule, ProbabilisticTensorDictModule] | None:
+    """The (parameter module, distribution module) pair of a two-stage probabilistic actor.
+
+    Such an actor (a ``TensorDictModule`` writing the distribution's parameters, then the
+    distribution) can be evaluated on tensors, without building intermediate TensorDicts.
+    """
+    if not isinstance(module, ProbabilisticTensorDictSequential) or len(module.module) != 2:
+        return None
+    first, last = module.module
+    if type(first) is not TensorDictModule or not isinstance(last, ProbabilisticTensorDictModule):
+        return None
+    if not set(last.in_keys) <= set(first.out_keys) or len(first.in_keys) != 1:
+        return None
+    return first, last
 
 
 def _policy_std(dist: D.Distribution) -> torch.Tensor:
@@ -171,6 +192,11 @@ class KLToInverseModelLoss(LossModule):
         self.weight = weight
         self.clamp_eps = clamp_eps
         self.reduction = "mean" if reduction is None else reduction
+        # Same Parameter objects as the actor's own (no copies, no targets): the policy can then be
+        # evaluated directly on tensors, which is several times cheaper than the TensorDict route.
+        own = {id(p) for p in actor_network.parameters()}
+        shared = all(id(p) in own for p in self.actor_network_params.values(True, True))
+        self._fast_policy = _tensor_path(actor_network) if shared else None
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -214,6 +240,19 @@ class KLToInverseModelLoss(LossModule):
                 return idm.build_dist_from_params(inputs)
             return idm.get_dist(inputs)
 
+    def _policy(self, inputs: TensorDictBase) -> D.Distribution:
+        if self._fast_policy is not None:
+            params, dist = self._fast_policy
+            out = params.module(inputs.get(params.in_keys[0]))
+            values = dict(zip(params.out_keys, out if isinstance(out, tuple) else (out,)))
+            kwargs = {
+                (name[-1] if isinstance(name, tuple) else name): values[key]
+                for name, key in zip(dist.dist_keys, dist.in_keys)
+            }
+            return dist.distribution_class(**kwargs, **dist.distribution_kwargs)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            return self.actor_network.get_dist(inputs)
+
     def _use_analytic(self, p_idm: D.Distribution, pi: D.Distribution) -> bool:
         closed_form = _is_diagonal_gaussian(p_idm) and _is_diagonal_gaussian(pi)
         if self.estimator == "analytic" and not closed_form:
@@ -249,8 +288,7 @@ class KLToInverseModelLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         inputs = self._module_inputs(tensordict)
         p_idm = self._teacher(inputs)
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            pi = self.actor_network.get_dist(inputs)
+        pi = self._policy(inputs)
         kl = self._kl(p_idm, pi)
         weight = self._weight(pi)
         loss = self._reduce_loss(self.coef * weight * kl, tensordict=tensordict)
