@@ -28,9 +28,15 @@ from torchrl_maad.data import ExpertDemos  # noqa: E402
 from torchrl_maad.trainers import checkpoint as ckpt  # noqa: E402
 
 
-def load_expert(run_dir: Path, device="cpu"):
+def checkpoint_file(run_dir: Path, which: str) -> Path:
+    """``best.pt`` (the best evaluated policy) when asked for and present, else ``checkpoint.pt``."""
+    best = run_dir / "best.pt"
+    return best if which == "best" and best.exists() else run_dir / "checkpoint.pt"
+
+
+def load_expert(run_dir: Path, which: str = "best", device="cpu"):
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    state = ckpt.load(run_dir / "checkpoint.pt", map_location=device)
+    state = ckpt.load(checkpoint_file(run_dir, which), map_location=device)
     env = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(env)
     env.close()
@@ -53,10 +59,10 @@ def rollout_episodes(env, policy, episodes: int, max_steps: int, deterministic: 
     return out
 
 
-def export_policy(run_dir: Path, path: Path, demos: ExpertDemos) -> Path:
+def export_policy(run_dir: Path, which: str, path: Path, demos: ExpertDemos) -> Path:
     """The expert's weights, its normaliser and the network settings: a small, self-contained file."""
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    state = ckpt.load(run_dir / "checkpoint.pt")
+    state = ckpt.load(checkpoint_file(run_dir, which))
     m = demos.metadata
     return ckpt.save_atomic(
         {
@@ -81,9 +87,11 @@ def main(argv=None) -> Path:
     p.add_argument("--random-episodes", type=int, default=10)
     p.add_argument("--sampled", action="store_true", help="sample actions (the released code) instead of the mean")
     p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--checkpoint", choices=("best", "last"), default="best",
+                   help="best.pt (highest evaluated return) if the run has one, or the last checkpoint")
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
-    cfg, actor = load_expert(args.run)
+    cfg, actor = load_expert(args.run, args.checkpoint)
     env = builders.make_env(cfg.env.id, seed=args.seed)
     try:
         episodes = rollout_episodes(env, actor, args.episodes, args.max_steps, not args.sampled, "expert")
@@ -95,11 +103,12 @@ def main(argv=None) -> Path:
     demos = ExpertDemos.from_episodes(
         episodes, env_id=cfg.env.id, suite=cfg.env.suite, random_returns=random_returns, seed=args.seed,
         extra={"policy": "mean action" if not args.sampled else "sampled actions", "dropped_episodes": 0,
-               "drop_rule": "none: every rolled-out episode is kept", "source_run": str(args.run)},
+               "drop_rule": "none: every rolled-out episode is kept", "source_run": str(args.run),
+               "checkpoint": checkpoint_file(args.run, args.checkpoint).name},
     )
     out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
     path = demos.save(out)
-    export_policy(args.run, path.with_name(f"{cfg.env.id}.expert.pt"), demos)
+    export_policy(args.run, args.checkpoint, path.with_name(f"{cfg.env.id}.expert.pt"), demos)
     m = demos.metadata
     print(f"{path}: {m.num_episodes} episodes, lengths {sorted(set(m.episode_lengths))}, expert return "
           f"{m.expert_return_mean:.1f} ± {m.expert_return_std:.1f}, random {m.random_return_mean:.1f} "

@@ -69,6 +69,7 @@ def test_online_method_runs_end_to_end(method, tmp_path, hopper_demos):
     assert final["frames"] >= 256
     assert torch.isfinite(torch.tensor(final["final/return_mean_action"]))
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "config.yaml").exists()
+    assert (tmp_path / "best.pt").exists()
     assert (tmp_path / "eval.csv").read_text().count("\n") >= 2
     assert (tmp_path / "learning_curve.png").stat().st_size > 1000
     if method != "ppo":
@@ -208,3 +209,23 @@ def test_killed_run_resumes_from_its_last_checkpoint(tmp_path, hopper_demos):
     assert final["frames"] == saved["frames"] + 256
     assert final["iteration"] == saved["iteration"] + 2
     assert final["normalizer"]["count"] == saved["normalizer"]["count"] + 256
+
+
+def test_make_demos_from_a_ppo_run(tmp_path, hopper_demos):
+    import make_demos
+
+    from torchrl_maad.data import load_demos
+    from torchrl_maad.envs import make_env
+
+    run_recipe("ppo", tmp_path / "run", hopper_demos)
+    out = make_demos.main([str(tmp_path / "run"), "--out", str(tmp_path / "d.npz"), "--episodes", "3",
+                           "--max-steps", "30", "--random-episodes", "10"])
+    env = make_env("Hopper-v5")
+    try:
+        demos = load_demos(out, env=env)
+    finally:
+        env.close()
+    m = demos.metadata
+    assert m.num_episodes == 3 and max(m.episode_lengths) <= 30 and m.random_episodes == 10
+    assert m.extra["checkpoint"] == "best.pt" and m.random_return_mean is not None
+    assert (tmp_path / "Hopper-v5.expert.pt").exists()

@@ -392,6 +392,9 @@ class ImitationTrainer:
             h.sampled_return.append(float(sampled.mean()))
             h.normalized_return.append(norm)
             self._write_history()
+            if float(mean_ret.mean()) >= max(h.mean_action_return):
+                # PPO's return can fall late in training: keep the best evaluated policy too.
+                ckpt.save_atomic(self.state_dict(), self.output_dir / "best.pt")
         return logs
 
     def final_evaluation(self) -> dict[str, float]:
