@@ -37,6 +37,7 @@ def checkpoint_file(run_dir: Path, which: str) -> Path:
 def load_expert(run_dir: Path, which: str = "best", device="cpu"):
     cfg = OmegaConf.load(run_dir / "config.yaml")
     state = ckpt.load(checkpoint_file(run_dir, which), map_location=device)
+    cfg.training = {"frames": state["frames"], "wall_clock_s": state.get("elapsed")}
     env = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(env)
     env.close()
@@ -104,7 +105,9 @@ def main(argv=None) -> Path:
         episodes, env_id=cfg.env.id, suite=cfg.env.suite, random_returns=random_returns, seed=args.seed,
         extra={"policy": "mean action" if not args.sampled else "sampled actions", "dropped_episodes": 0,
                "drop_rule": "none: every rolled-out episode is kept", "source_run": str(args.run),
-               "checkpoint": checkpoint_file(args.run, args.checkpoint).name},
+               "checkpoint": checkpoint_file(args.run, args.checkpoint).name,
+               "expert_training_frames": cfg.training.frames,
+               "expert_training_wall_clock_s": cfg.training.wall_clock_s},
     )
     out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
     path = demos.save(out)

@@ -168,6 +168,7 @@ class ImitationTrainer:
         self.progress = progress
         self.frames = 0
         self.iteration = 0
+        self.elapsed = 0.0  # wall-clock seconds of training, summed over resumed sessions
         self.history = History()
         self._next_eval = config.eval_every_frames
         self._next_checkpoint = config.checkpoint_every_frames
@@ -181,13 +182,14 @@ class ImitationTrainer:
                    dynamic_ncols=True, desc=self.method.name)
         if self.frames == 0 and self.eval_env is not None:
             self._log(self.evaluate(self.config.eval_episodes))  # the starting point of the curve
-        start, start_frames = time.perf_counter(), self.frames
+        start, start_frames, start_elapsed = time.perf_counter(), self.frames, self.elapsed
         collect_start = start
         try:
             for batch in self.collector:
                 collect_time = time.perf_counter() - collect_start
                 logs = self._iteration(batch)
                 logs["time/collect"] = collect_time
+                self.elapsed = start_elapsed + time.perf_counter() - start
                 fps = (self.frames - start_frames) / max(time.perf_counter() - start, 1e-9)
                 logs["time/fps"] = fps
                 self._maybe_evaluate(logs)
@@ -402,7 +404,7 @@ class ImitationTrainer:
             return {}
         logs = self.evaluate(self.config.final_eval_episodes, prefix="final")
         self._log(logs)
-        summary = {"frames": self.frames, **logs}
+        summary = {"frames": self.frames, "wall_clock_s": round(self.elapsed, 1), **logs}
         (self.output_dir / "final.json").write_text(__import__("json").dumps(summary, indent=2))
         return logs
 
@@ -438,6 +440,7 @@ class ImitationTrainer:
             "method": self.method.name,
             "frames": self.frames,
             "iteration": self.iteration,
+            "elapsed": self.elapsed,
             "next_eval": self._next_eval,
             "next_checkpoint": self._next_checkpoint,
             "history": asdict(self.history),
@@ -462,6 +465,7 @@ class ImitationTrainer:
         if state["method"] != self.method.name:
             raise ValueError(f"checkpoint is a {state['method']!r} run, this is {self.method.name!r}.")
         self.frames, self.iteration = state["frames"], state["iteration"]
+        self.elapsed = state.get("elapsed", 0.0)
         self._next_eval, self._next_checkpoint = state["next_eval"], state["next_checkpoint"]
         self.history = History(**state["history"])
         self.normalizer.load_state_dict(state["normalizer"])
