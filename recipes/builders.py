@@ -136,9 +136,9 @@ def build_regularizer(cfg, method: Method, actor, demos: ExpertDemos, idm_traine
             num_samples=r.num_samples,
             weight=r.weight,
         )
-        return RegularizerParts(
-            loss, demos.observations().to(device), "loss_kl_idm", idm_trainer, prepare=loss.annotate_teacher
-        )
+        # Only (s, s'): every PPO minibatch indexes this set, fewer entries is less work.
+        expert = demos.observations().select(*loss.in_keys).to(device)
+        return RegularizerParts(loss, expert, "loss_kl_idm", idm_trainer, prepare=loss.annotate_teacher)
     if method.regularizer == "bc":
         from torchrl.objectives import BCLoss
 
