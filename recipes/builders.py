@@ -33,6 +33,20 @@ from torchrl_maad.trainers import (
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
 IMITATION_REWARD = "imitation_reward"
+EXECUTED_ACTION = "executed_action"
+
+
+class ExecutedAction:
+    """``batch -> batch`` writing the action the env executed (the sample clipped to the bounds)
+    at ``executed_action``, then applying ``then`` (the D(s, a) reward)."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor, then):
+        self.low, self.high, self.then = low, high, then
+
+    def __call__(self, batch):
+        action = batch.get("action")
+        batch.set(EXECUTED_ACTION, action.clamp(self.low.to(action), self.high.to(action)))
+        return self.then(batch)
 
 
 def resolve_path(path: str | Path) -> Path:
@@ -151,13 +165,17 @@ def build_regularizer(cfg, method: Method, actor, demos: ExpertDemos, idm_traine
 def build_adversarial(cfg, method: Method, obs_dim: int, act_dim: int, normalizer, demos: ExpertDemos, device):
     d = cfg.discriminator
     if method.discriminator_inputs == "sa":
-        in_keys, sizes = ["observation", "action"], [obs_dim, act_dim]
-        expert = demos.subsample(d.subsample, with_actions=True).select(*in_keys)
+        # D(s, a) must compare the actions the env executed: the agent's stored sample is unclipped
+        # while the expert's actions are within bounds (see ExecutedAction).
+        in_keys, sizes = ["observation", EXECUTED_ACTION], [obs_dim, act_dim]
+        expert = demos.subsample(d.subsample, with_actions=True).select("observation", "action")
+        expert.rename_key_("action", EXECUTED_ACTION)
     else:
         in_keys, sizes = ["observation", ("next", "observation")], [obs_dim, obs_dim]
         expert = demos.subsample(d.subsample).select(*in_keys)
     disc = Discriminator(
-        sizes, in_keys=in_keys, num_cells=list(d.num_cells), spectral_norm=d.spectral_norm, normalizer=normalizer
+        sizes, in_keys=in_keys, num_cells=list(d.num_cells), spectral_norm=d.spectral_norm, normalizer=normalizer,
+        normalize_keys=[k for k in in_keys if k != EXECUTED_ACTION],
     ).to(device)
     loss = AdversarialDiscriminatorLoss(
         disc, entropy_coeff=d.entropy_coeff, gp_lambda=d.gp_lambda, gradient_penalty=d.gradient_penalty
@@ -165,7 +183,7 @@ def build_adversarial(cfg, method: Method, obs_dim: int, act_dim: int, normalize
     return AdversarialParts(disc, loss, torch.optim.Adam(disc.parameters(), lr=d.lr, foreach=True), expert.to(device))
 
 
-def build_reward(cfg, method: Method, adversarial, demos, normalizer, device):
+def build_reward(cfg, method: Method, adversarial, demos, normalizer, action_spec=None):
     """The surrogate reward as ``(callable, reward_key, (get_state, set_state) | None)``."""
     if method.reward == "env":
         return None, "reward", None
@@ -173,6 +191,8 @@ def build_reward(cfg, method: Method, adversarial, demos, normalizer, device):
         from torchrl_maad.envs.transforms import AdversarialRewardTransform
 
         transform = AdversarialRewardTransform(adversarial.discriminator, out_keys=[IMITATION_REWARD])
+        if method.discriminator_inputs == "sa":
+            transform = ExecutedAction(action_spec.space.low, action_spec.space.high, transform)
         return transform, IMITATION_REWARD, None
     return build_trajectory_reward(cfg, method, demos, normalizer)
 

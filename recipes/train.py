@@ -46,6 +46,7 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
     probe = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(probe)
     demos = builders.load_expert_demos(cfg, probe) if method.needs_demos else None
+    action_spec = probe.action_spec
     probe.close()
     normalizer, actor, critic = builders.build_networks(cfg, obs_dim, act_dim, device)
     adversarial = (
@@ -53,7 +54,7 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
         if method.reward == "adversarial"
         else None
     )
-    reward, reward_key, reward_state = builders.build_reward(cfg, method, adversarial, demos, normalizer, device)
+    reward, reward_key, reward_state = builders.build_reward(cfg, method, adversarial, demos, normalizer, action_spec)
     idm_trainer = builders.build_idm_trainer(cfg, obs_dim, act_dim, normalizer, device) if method.needs_idm else None
     regularizer = builders.build_regularizer(cfg, method, actor, demos, idm_trainer, device) if demos else None
     ppo = builders.build_ppo(cfg, actor, critic, reward_key)

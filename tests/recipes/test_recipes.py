@@ -229,3 +229,20 @@ def test_make_demos_from_a_ppo_run(tmp_path, hopper_demos):
     assert m.num_episodes == 3 and max(m.episode_lengths) <= 30 and m.random_episodes == 10
     assert m.extra["checkpoint"] == "best.pt" and m.random_return_mean is not None
     assert (tmp_path / "Hopper-v5.expert.pt").exists()
+
+
+def test_gail_bc_discriminator_sees_executed_actions(tmp_path, hopper_demos):
+    import builders
+    from tensordict import TensorDict
+
+    from torchrl_maad.envs import make_env
+
+    env = make_env("Hopper-v5")
+    spec = env.action_spec
+    env.close()
+    seen = {}
+    wrapped = builders.ExecutedAction(spec.space.low, spec.space.high, lambda b: seen.setdefault("b", b))
+    batch = TensorDict({"action": torch.tensor([[3.0, -2.0, 0.5]])}, [1])
+    wrapped(batch)
+    torch.testing.assert_close(seen["b"]["executed_action"], torch.tensor([[1.0, -1.0, 0.5]]))
+    torch.testing.assert_close(batch["action"], torch.tensor([[3.0, -2.0, 0.5]]))  # PPO's sample untouched
