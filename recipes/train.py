@@ -73,8 +73,16 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
     return trainer, closers
 
 
+def check_device(name: str) -> torch.device:
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={name} was asked for, but this torch build sees no CUDA device; use device=cpu.")
+    return device
+
+
 def run(cfg: DictConfig) -> dict:
     method = get_method(cfg.method.name)
+    check_device(cfg.device)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.num_threads)
     if cfg.speedups:

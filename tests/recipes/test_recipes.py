@@ -246,3 +246,9 @@ def test_gail_bc_discriminator_sees_executed_actions(tmp_path, hopper_demos):
     wrapped(batch)
     torch.testing.assert_close(seen["b"]["executed_action"], torch.tensor([[1.0, -1.0, 0.5]]))
     torch.testing.assert_close(batch["action"], torch.tensor([[3.0, -2.0, 0.5]]))  # PPO's sample untouched
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message shown when CUDA is missing")
+def test_cuda_without_a_gpu_is_a_clear_error(tmp_path, hopper_demos):
+    with pytest.raises(ValueError, match="device=cuda"):
+        run_recipe("ppo", tmp_path, hopper_demos, extra=["device=cuda"])
