@@ -133,7 +133,7 @@ class ExpertDemos:
         (2, 12, 6.0)
         >>> "action" in loaded.observations().keys()
         False
-        >>> loaded.subsample(every=4).batch_size
+        >>> loaded.subsample(every=4, generator=torch.Generator().manual_seed(0)).batch_size
         torch.Size([3])
     """
 
