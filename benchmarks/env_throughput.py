@@ -69,7 +69,7 @@ def torchrl_gymenv(env_id: str, num_envs: int):
 
     Not offered by ``make_env``: its ``("next", "observation")`` at done steps is all zeros.
     """
-    from torchrl.envs import ClipTransform, Compose, DoubleToFloat, GymEnv, InitTracker, RewardSum, StepCounter
+    from torchrl.envs import ClipTransform, DoubleToFloat, GymEnv, InitTracker, RewardSum, StepCounter
 
     env = GymEnv(env_id, num_envs=num_envs)
     for t in (DoubleToFloat(in_keys=["observation"]), ClipTransform(in_keys_inv=["action"], low=-1.0, high=1.0)):

@@ -140,8 +140,8 @@ def main(argv: list[str] | None = None) -> str:
         f"agent seed 0, demo seeds 100..{100 + args.demos - 1}",
         f"problem : 1 x {args.steps} agent steps vs {args.demos} x {args.steps} demo steps, "
         f"reg={args.reg}, {args.iters} iterations, float64",
-        f"ours    : ot_rewards(backend='torch'), one batched call "
-        f"(auto domain -> standard-domain float64 bmm), includes cost matrices",
+        "ours    : ot_rewards(backend='torch'), one batched call "
+        "(auto domain -> standard-domain float64 bmm), includes cost matrices",
         f"POT     : ot_rewards(backend='pot'): {args.demos} x (ot.dist + ot.sinkhorn("
         f"numItermax={args.iters}, stopThr=0)), includes cost matrices",
         "timing  : repeats interleaved (one call of each variant per round), after one warm-up "

@@ -22,7 +22,6 @@ from torchrl_maad.modules import (
 from torchrl_maad.objectives import AdversarialDiscriminatorLoss, InverseDynamicsLoss, KLToInverseModelLoss
 from torchrl_maad.trainers import (
     AdversarialParts,
-    ImitationTrainer,
     InverseDynamicsTrainer,
     Method,
     PPOParts,

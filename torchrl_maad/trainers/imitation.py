@@ -1,7 +1,7 @@
 """Algorithm 1 of the paper as one readable loop, shared by PPO experts, MAAD and the ILO baselines."""
 from __future__ import annotations
 
-import logging
+import json
 import math
 import time
 from collections.abc import Callable
@@ -19,7 +19,6 @@ from torchrl_maad.trainers.evaluation import evaluate_policy, normalized_return
 from torchrl_maad.trainers.inverse_dynamics import InverseDynamicsTrainer
 from torchrl_maad.trainers.methods import Method
 
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -405,7 +404,7 @@ class ImitationTrainer:
         logs = self.evaluate(self.config.final_eval_episodes, prefix="final")
         self._log(logs)
         summary = {"frames": self.frames, "wall_clock_s": round(self.elapsed, 1), **logs}
-        (self.output_dir / "final.json").write_text(__import__("json").dumps(summary, indent=2))
+        (self.output_dir / "final.json").write_text(json.dumps(summary, indent=2))
         return logs
 
     def _write_history(self) -> None:
