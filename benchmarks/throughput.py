@@ -20,10 +20,11 @@ from pathlib import Path
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from env_throughput import raw_gym_fps  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 ENV = "Hopper-v5"
@@ -40,20 +41,6 @@ class _Capture:
         if not self.rows or self.rows[-1].get("_step") != step:
             self.rows.append({"_step": step})
         self.rows[-1][name] = value
-
-
-def raw_steps_per_second(steps: int) -> float:
-    env = gym.make(ENV)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    start = time.perf_counter()
-    for _ in range(steps):
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            env.reset()
-    elapsed = time.perf_counter() - start
-    env.close()
-    return steps / elapsed
 
 
 def _cfg(method: str, demos: Path, out: Path, iterations: int, extra=()):
@@ -139,7 +126,7 @@ def main(argv=None) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         demos = ensure_demos(ROOT / "demos" / f"{ENV}.npz", tmp)
-        raw = raw_steps_per_second(20_000)
+        raw = raw_gym_fps(ENV, 20_000)
         collect = collection_fps(_cfg("ppo", demos, tmp / "c", args.iterations, extra), args.iterations)
         ppo, ppo_t = trainer_fps(_cfg("ppo", demos, tmp / "ppo", args.iterations, extra))
         ail, ail_t = trainer_fps(_cfg("maad-ail", demos, tmp / "ail", args.iterations, extra))
