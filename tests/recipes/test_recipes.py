@@ -252,3 +252,12 @@ def test_gail_bc_discriminator_sees_executed_actions(tmp_path, hopper_demos):
 def test_cuda_without_a_gpu_is_a_clear_error(tmp_path, hopper_demos):
     with pytest.raises(ValueError, match="device=cuda"):
         run_recipe("ppo", tmp_path, hopper_demos, extra=["device=cuda"])
+
+
+def test_experts_table_lists_every_shipped_demo_file():
+    import experts_table
+
+    text = experts_table.table()
+    for path in (ROOT / "demos").glob("*.npz"):
+        assert f"| {path.stem} |" in text
+    assert "<!-- experts-table:start -->" in (ROOT / "demos" / "README.md").read_text()
