@@ -2,9 +2,9 @@
 #   python recipes/train.py method=maad-ail env=hopper seed=1 collector.total_frames=2_000_000
 # Values marked (paper) come from the paper's hyper-parameter table (appendix).
 defaults:
+  - _self_            # first: the method and env files below override these shared values
   - method: maad-ail
   - env: hopper
-  - _self_
 
 seed: 0
 device: cpu            # cpu | cuda: the learner (networks, losses, Sinkhorn) on the GPU, MuJoCo on the CPU

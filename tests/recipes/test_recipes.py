@@ -261,3 +261,14 @@ def test_experts_table_lists_every_shipped_demo_file():
     for path in (ROOT / "demos").glob("*.npz"):
         assert f"| {path.stem} |" in text
     assert "<!-- experts-table:start -->" in (ROOT / "demos" / "README.md").read_text()
+
+
+def test_method_and_env_files_override_the_shared_defaults():
+    dmc = compose_cfg(["env=walker-walk", "method=maad-ot"])
+    assert dmc.regularizer.coef == 1.0 and list(dmc.policy.num_cells) == [256, 256]
+    assert dmc.trajectory.auto_scale == 100.0
+    gym = compose_cfg(["env=hopper", "method=gail-bc"])
+    assert gym.regularizer.coef == 10.0 and gym.bc.loss == "l2"
+    assert compose_cfg(["env=hopper", "method=ppo", "ppo.epochs=3"]).ppo.epochs == 3  # command line wins
+    quick = compose_cfg(["method=maad-ail"])
+    assert quick.env.id == "Hopper-v5"

@@ -1,10 +1,6 @@
 # @package _global_
 method:
   name: ppo
-# PPO expert trainer on the env reward (standard MuJoCo PPO settings: lr 3e-4, 10 epochs).
-policy:
-  lr: 3.0e-4
-  critic_lr: 3.0e-4
-  init_std: 1.0
-ppo:
-  epochs: 10
+# The PPO expert trainer uses the shared PPO settings of config.yaml (the paper's table: lr 1e-4,
+# 9 epochs, clip 0.2, minibatch 64, rollout 2048, initial std 0.5): every expert in demos/ was
+# trained with exactly these.
