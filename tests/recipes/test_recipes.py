@@ -272,3 +272,27 @@ def test_method_and_env_files_override_the_shared_defaults():
     assert compose_cfg(["env=hopper", "method=ppo", "ppo.epochs=3"]).ppo.epochs == 3  # command line wins
     quick = compose_cfg(["method=maad-ail"])
     assert quick.env.id == "Hopper-v5"
+
+
+def test_non_functional_clip_ppo_loss_matches_the_functional_one():
+    from tensordict import TensorDict
+    from torchrl.objectives import ClipPPOLoss
+
+    from torchrl_maad.modules import make_gaussian_actor, make_value_network
+
+    actor, critic = make_gaussian_actor(5, 2), make_value_network(5)
+    with torch.no_grad():
+        td = actor(TensorDict({"observation": torch.randn(64, 5)}, [64]))
+        td["action_log_prob"] += 0.1 * torch.randn(64)  # ratios away from 1, so clipping matters
+    td["advantage"], td["value_target"] = torch.randn(64, 1), torch.randn(64, 1)
+    results = []
+    for functional in (True, False):
+        loss = ClipPPOLoss(actor, critic, entropy_bonus=False, critic_coeff=0.5, loss_critic_type="l2",
+                           functional=functional)
+        actor.zero_grad(), critic.zero_grad()
+        out = loss(td.clone())
+        (out["loss_objective"] + out["loss_critic"]).backward()
+        results.append([out["loss_objective"].detach(), out["loss_critic"].detach()]
+                       + [p.grad.clone() for p in [*actor.parameters(), *critic.parameters()]])
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b)
