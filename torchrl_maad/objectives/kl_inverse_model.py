@@ -44,6 +44,15 @@ def _tensor_path(module) -> tuple[TensorDictModule, ProbabilisticTensorDictModul
     return first, last
 
 
+def _build_distribution(module: ProbabilisticTensorDictModule, lookup) -> D.Distribution:
+    """``module``'s distribution from its parameters, read with ``lookup(key)``."""
+    kwargs = {
+        (name[-1] if isinstance(name, tuple) else name): lookup(key)
+        for name, key in zip(module.dist_keys, module.in_keys)
+    }
+    return module.distribution_class(**kwargs, **module.distribution_kwargs)
+
+
 def _policy_std(dist: D.Distribution) -> torch.Tensor:
     if isinstance(dist, TanhNormal):
         return dist.scale
@@ -233,25 +242,26 @@ class KLToInverseModelLoss(LossModule):
             out.set(key, params.get(key))
         return out
 
-    def _teacher(self, inputs: TensorDictBase) -> D.Distribution:
+    def _has_teacher_params(self, tensordict: TensorDictBase) -> bool:
+        keys = tensordict.keys()
+        return all(key in keys for key in self.inverse_model.dist_params_keys)
+
+    def _teacher(self, tensordict: TensorDictBase) -> D.Distribution:
+        """The IDM's distribution: rebuilt from annotated parameters, else by running the IDM."""
         idm = self.inverse_model
         with torch.no_grad():
-            if all(key in inputs.keys() for key in idm.dist_params_keys):
-                return idm.build_dist_from_params(inputs)
-            return idm.get_dist(inputs)
+            if self._has_teacher_params(tensordict):
+                return _build_distribution(idm.module[-1], tensordict.get)
+            return idm.get_dist(self._module_inputs(tensordict))
 
-    def _policy(self, inputs: TensorDictBase) -> D.Distribution:
+    def _policy(self, tensordict: TensorDictBase) -> D.Distribution:
         if self._fast_policy is not None:
             params, dist = self._fast_policy
-            out = params.module(inputs.get(params.in_keys[0]))
+            out = params.module(tensordict.get(self.tensor_keys.observation))
             values = dict(zip(params.out_keys, out if isinstance(out, tuple) else (out,)))
-            kwargs = {
-                (name[-1] if isinstance(name, tuple) else name): values[key]
-                for name, key in zip(dist.dist_keys, dist.in_keys)
-            }
-            return dist.distribution_class(**kwargs, **dist.distribution_kwargs)
+            return _build_distribution(dist, values.__getitem__)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            return self.actor_network.get_dist(inputs)
+            return self.actor_network.get_dist(self._module_inputs(tensordict))
 
     def _use_analytic(self, p_idm: D.Distribution, pi: D.Distribution) -> bool:
         closed_form = _is_diagonal_gaussian(p_idm) and _is_diagonal_gaussian(pi)
@@ -286,9 +296,8 @@ class KLToInverseModelLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        inputs = self._module_inputs(tensordict)
-        p_idm = self._teacher(inputs)
-        pi = self._policy(inputs)
+        p_idm = self._teacher(tensordict)
+        pi = self._policy(tensordict)
         kl = self._kl(p_idm, pi)
         weight = self._weight(pi)
         loss = self._reduce_loss(self.coef * weight * kl, tensordict=tensordict)
