@@ -1,6 +1,6 @@
 """End-to-end throughput on Hopper-v5: raw stepping, TorchRL collection, plain PPO and MAAD-AIL.
 
-    python benchmarks/throughput.py [--iterations 5] [--output benchmarks/throughput.txt]
+    python benchmarks/throughput.py [--iterations 5] [--rounds 3] [--num-envs N] [--override KEY=VALUE]
 
 All four are measured in ONE run on the same machine, at the paper's PPO settings (2048 frames per
 batch, 10 epochs x 32 minibatches of 64), so their ratios are comparable even on a shared machine.
@@ -114,23 +114,39 @@ def ensure_demos(path: Path | None, tmp: Path) -> Path:
     return demos.save(tmp / "random_hopper.npz")
 
 
+def _median(values) -> float:
+    return float(np.median(values))
+
+
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--iterations", type=int, default=5, help="timed PPO iterations (after one warm-up)")
+    p.add_argument("--iterations", type=int, default=5, help="timed PPO iterations per run (after one warm-up)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all four settings; medians reported")
     p.add_argument("--num-envs", type=int, default=None, help="override collector.num_envs")
+    p.add_argument("--override", action="append", default=[], help="extra Hydra override for ppo and maad-ail")
     p.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "throughput.txt")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    extra = [f"collector.num_envs={args.num_envs}"] if args.num_envs else []
+    extra = ([f"collector.num_envs={args.num_envs}"] if args.num_envs else []) + args.override
     load_start = os.getloadavg()
+    runs: dict[str, list[float]] = {"raw": [], "collect": [], "ppo": [], "ail": []}
+    timings: dict[str, list[dict]] = {"ppo": [], "ail": []}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         demos = ensure_demos(ROOT / "demos" / f"{ENV}.npz", tmp)
-        raw = raw_gym_fps(ENV, 20_000)
-        collect = collection_fps(_cfg("ppo", demos, tmp / "c", args.iterations, extra), args.iterations)
-        ppo, ppo_t = trainer_fps(_cfg("ppo", demos, tmp / "ppo", args.iterations, extra))
-        ail, ail_t = trainer_fps(_cfg("maad-ail", demos, tmp / "ail", args.iterations, extra))
+        # Interleaved, so that a slow spell of the shared machine hits every setting alike.
+        for r in range(args.rounds):
+            runs["raw"].append(raw_gym_fps(ENV, 20_000))
+            runs["collect"].append(collection_fps(_cfg("ppo", demos, tmp / f"c{r}", args.iterations, extra), args.iterations))
+            for key, method in (("ppo", "ppo"), ("ail", "maad-ail")):
+                fps, seconds = trainer_fps(_cfg(method, demos, tmp / f"{key}{r}", args.iterations, extra))
+                runs[key].append(fps)
+                timings[key].append(seconds)
     cfg = _cfg("maad-ail", demos, Path("."), args.iterations, extra)
+    raw, collect, ppo, ail = (_median(runs[k]) for k in ("raw", "collect", "ppo", "ail"))
+    extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo"], runs["ail"])]
+    ratios = [a_ / r_ for a_, r_ in zip(runs["ail"], runs["raw"])]
+    ppo_t, ail_t = ({k: _median([t[k] for t in timings[m]]) for k in timings[m][0]} for m in ("ppo", "ail"))
     lines = [
         "Throughput on Hopper-v5 (frames = env interactions, all envs together)",
         f"command : python benchmarks/throughput.py {' '.join(argv or sys.argv[1:])}".rstrip(),
@@ -144,18 +160,28 @@ def main(argv=None) -> str:
         f"expert transitions per minibatch, {cfg.discriminator.epochs} D pass over the subsampled demos; "
         f"demos: {'shipped expert file' if 'random_hopper' not in str(demos) else 'random-policy stand-in'}",
         "",
-        f"{'setting':<40}{'frames/s':>10}{'x raw':>8}",
-        f"{'raw gymnasium step, random actions':<40}{raw:>10.0f}{1.0:>8.3f}",
-        f"{'TorchRL collection alone':<40}{collect:>10.0f}{collect / raw:>8.3f}",
-        f"{'ppo (end to end)':<40}{ppo:>10.0f}{ppo / raw:>8.3f}",
-        f"{'maad-ail (end to end)':<40}{ail:>10.0f}{ail / raw:>8.3f}",
+        f"medians over {args.rounds} interleaved rounds of {args.iterations} timed iterations each; "
+        f"overrides: {' '.join(extra) or 'none'}",
         "",
-        f"MAAD extras on top of plain ppo: {ppo / ail - 1:+.1%} time per frame",
+        f"{'setting':<40}{'frames/s':>10}{'x raw':>8}   per round (frames/s)",
+        *(
+            f"{name:<40}{v:>10.0f}{v / raw:>8.3f}   " + " ".join(f"{x:.0f}" for x in runs[k])
+            for name, k, v in (
+                ("raw gymnasium step, random actions", "raw", raw),
+                ("TorchRL collection alone", "collect", collect),
+                ("ppo (end to end)", "ppo", ppo),
+                ("maad-ail (end to end)", "ail", ail),
+            )
+        ),
+        "",
+        f"MAAD extras on top of plain ppo: {_median(extras):+.1%} time per frame (median of the rounds: "
+        + ", ".join(f"{e:+.1%}" for e in extras) + ")",
+        "maad-ail / raw per round: " + ", ".join(f"{x:.3f}" for x in ratios),
         "seconds per 2048-frame iteration: "
         + "; ".join(f"ppo {k[5:]} {v:.2f}" for k, v in ppo_t.items() if k != "time/fps")
         + " | " + "; ".join(f"maad-ail {k[5:]} {v:.2f}" for k, v in ail_t.items() if k != "time/fps"),
-        f"targets: maad-ail >= 0.2 x raw ({'met' if ail / raw >= 0.2 else 'NOT met'}); "
-        f"extras <= 30% ({'met' if ppo / ail - 1 <= 0.3 else 'NOT met'})",
+        f"targets (on the medians): maad-ail >= 0.2 x raw ({'met' if ail / raw >= 0.2 else 'NOT met'}); "
+        f"extras <= 30% ({'met' if _median(extras) <= 0.3 else 'NOT met'})",
     ]
     text = "\n".join(lines) + "\n"
     args.output.write_text(text)

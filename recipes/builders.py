@@ -7,7 +7,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_maad.data import ExpertDemos, load_demos
@@ -19,7 +18,12 @@ from torchrl_maad.modules import (
     make_gaussian_actor,
     make_value_network,
 )
-from torchrl_maad.objectives import AdversarialDiscriminatorLoss, InverseDynamicsLoss, KLToInverseModelLoss
+from torchrl_maad.objectives import (
+    AdversarialDiscriminatorLoss,
+    InverseDynamicsLoss,
+    KLToInverseModelLoss,
+    LeanClipPPOLoss,
+)
 from torchrl_maad.trainers import (
     AdversarialParts,
     InverseDynamicsTrainer,
@@ -90,9 +94,16 @@ def build_networks(cfg: DictConfig, obs_dim: int, act_dim: int, device):
     return normalizer, actor, critic
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (one call per step instead of a dozen small ones)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def build_ppo(cfg: DictConfig, actor, critic, reward_key: str) -> PPOParts:
     p = cfg.ppo
-    loss = ClipPPOLoss(
+    # ClipPPOLoss itself, with a tensor-level minibatch path for our Gaussian actor (same values
+    # and gradients, tested); any other actor goes through ClipPPOLoss.forward.
+    loss = LeanClipPPOLoss(
         actor,
         critic,
         clip_epsilon=p.clip_epsilon,
@@ -114,8 +125,8 @@ def build_ppo(cfg: DictConfig, actor, critic, reward_key: str) -> PPOParts:
         critic=critic,
         loss=loss,
         advantage=advantage,
-        actor_optimizer=torch.optim.Adam(actor.parameters(), lr=cfg.policy.lr, foreach=True),
-        critic_optimizer=torch.optim.Adam(critic.parameters(), lr=cfg.policy.critic_lr, foreach=True),
+        actor_optimizer=adam(actor.parameters(), lr=cfg.policy.lr),
+        critic_optimizer=adam(critic.parameters(), lr=cfg.policy.critic_lr),
     )
 
 
@@ -182,7 +193,7 @@ def build_adversarial(cfg, method: Method, obs_dim: int, act_dim: int, normalize
     loss = AdversarialDiscriminatorLoss(
         disc, entropy_coeff=d.entropy_coeff, gp_lambda=d.gp_lambda, gradient_penalty=d.gradient_penalty
     )
-    return AdversarialParts(disc, loss, torch.optim.Adam(disc.parameters(), lr=d.lr, foreach=True), expert.to(device))
+    return AdversarialParts(disc, loss, adam(disc.parameters(), lr=d.lr), expert.to(device))
 
 
 def build_reward(cfg, method: Method, adversarial, demos, normalizer, action_spec=None):

@@ -247,10 +247,21 @@ class TestTanhPolicy:
 
 
 class TestAnnotatedTeacher:
-    @pytest.mark.parametrize("kwargs", [{}, {"num_components": 2}])
-    def test_annotated_teacher_gives_the_same_loss_and_gradients(self, kwargs):
+    # With a one-component IDM the annotated batch takes the closed-form tensor path; the plain
+    # batch goes through torch.distributions, so these compare the two routes.
+    @pytest.mark.parametrize(
+        "kwargs, loss_kwargs",
+        [
+            ({}, {}),
+            ({}, {"direction": "reverse"}),
+            ({}, {"weight": "policy_variance", "coef": 3.0}),
+            ({}, {"reduction": "sum"}),
+            ({"num_components": 2}, {}),
+        ],
+    )
+    def test_annotated_teacher_gives_the_same_loss_and_gradients(self, kwargs, loss_kwargs):
         actor, idm, td = make_actor(), make_idm(**kwargs), expert_batch()
-        loss = KLToInverseModelLoss(actor, idm)
+        loss = KLToInverseModelLoss(actor, idm, **loss_kwargs)
         annotated = loss.annotate_teacher(td)
         assert all(k in annotated.keys() for k in idm.dist_params_keys)
         assert set(td.keys()) < set(annotated.keys())  # the input is not modified
@@ -266,6 +277,16 @@ class TestAnnotatedTeacher:
         for g, p in zip(grads, actor.parameters()):
             torch.testing.assert_close(p.grad, g)
         assert all(p.grad is None for p in idm.parameters())
+
+    def test_tensor_path_is_taken_only_where_it_applies(self):
+        actor, td = make_actor(), expert_batch()
+        one = KLToInverseModelLoss(actor, make_idm())
+        assert one.tensor_inputs(td) is None  # not annotated
+        assert len(one.tensor_inputs(one.annotate_teacher(td))) == 3
+        mc = KLToInverseModelLoss(actor, make_idm(), estimator="mc")
+        assert mc.tensor_inputs(mc.annotate_teacher(td)) is None
+        mixture = KLToInverseModelLoss(actor, make_idm(num_components=2))
+        assert mixture.tensor_inputs(mixture.annotate_teacher(td)) is None
 
     def test_annotation_skips_the_inverse_model(self, monkeypatch):
         actor, idm, td = make_actor(), make_idm(), expert_batch()

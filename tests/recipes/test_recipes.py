@@ -296,3 +296,47 @@ def test_non_functional_clip_ppo_loss_matches_the_functional_one():
                        + [p.grad.clone() for p in [*actor.parameters(), *critic.parameters()]])
     for a, b in zip(*results):
         torch.testing.assert_close(a, b)
+
+
+def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path, hopper_demos):
+    """The trainer's tensor-level minibatches (LeanClipPPOLoss + KL tensor path) change nothing."""
+    import copy
+
+    import train
+
+    from torchrl_maad.trainers.imitation import _tensor_inputs
+
+    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY])
+    trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
+    try:
+        batch = next(iter(trainer.collector))
+        trainer.normalizer.update(batch.get("observation"))
+        reg = trainer.regularizer
+        reg.idm_trainer.extend(batch)
+        reg.idm_trainer.train()
+        trainer._regularizer_data = reg.prepare(reg.expert_data)
+        with torch.no_grad():
+            batch = trainer.reward(batch)
+        ppo = trainer.ppo
+        parts = (ppo.actor, ppo.critic, ppo.actor_optimizer, ppo.critic_optimizer)
+        start = copy.deepcopy([part.state_dict() for part in parts])
+        results = []
+        for tensor_path in (True, False):
+            for part, state in zip(parts, copy.deepcopy(start)):
+                part.load_state_dict(state)
+            trainer.ppo.loss.lean_unsupported = None if tensor_path else "forced off"
+            trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data) if tensor_path else None
+            assert (trainer._regularizer_columns is not None) == tensor_path
+            torch.manual_seed(3)
+            logs = trainer._ppo_update(batch.clone())
+            params = [p.detach().clone() for p in [*trainer.ppo.actor.parameters(), *trainer.ppo.critic.parameters()]]
+            results.append((logs, params))
+        (fast_logs, fast), (slow_logs, slow) = results
+        assert set(fast_logs) == set(slow_logs)
+        for key in slow_logs:
+            assert fast_logs[key] == pytest.approx(slow_logs[key], rel=1e-4, abs=1e-6), key
+        for a, b in zip(fast, slow):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    finally:
+        for close in closers:
+            close()

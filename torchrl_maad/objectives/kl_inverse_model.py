@@ -6,18 +6,15 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import (
-    ProbabilisticTensorDictModule,
-    ProbabilisticTensorDictSequential,
-    TensorDictModule,
-    dispatch,
-)
+from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.modules import TanhNormal
 from torchrl.objectives import LossModule
 
 from torchrl_maad.modules.inverse_dynamics import InverseDynamicsModel
+from torchrl_maad.objectives._gaussian import diagonal_normal_kl
+from torchrl_maad.objectives._tensor_path import build_distribution, diagonal_normal_keys, two_stage_actor
 
 _ESTIMATORS = ("auto", "analytic", "mc")
 _DIRECTIONS = ("forward", "reverse")
@@ -26,31 +23,6 @@ _WEIGHTS = ("none", "policy_variance")
 
 def _is_diagonal_gaussian(dist: D.Distribution) -> bool:
     return isinstance(dist, D.Independent) and type(dist.base_dist) is D.Normal
-
-
-def _tensor_path(module) -> tuple[TensorDictModule, ProbabilisticTensorDictModule] | None:
-    """The (parameter module, distribution module) pair of a two-stage probabilistic actor.
-
-    Such an actor (a ``TensorDictModule`` writing the distribution's parameters, then the
-    distribution) can be evaluated on tensors, without building intermediate TensorDicts.
-    """
-    if not isinstance(module, ProbabilisticTensorDictSequential) or len(module.module) != 2:
-        return None
-    first, last = module.module
-    if type(first) is not TensorDictModule or not isinstance(last, ProbabilisticTensorDictModule):
-        return None
-    if not set(last.in_keys) <= set(first.out_keys) or len(first.in_keys) != 1:
-        return None
-    return first, last
-
-
-def _build_distribution(module: ProbabilisticTensorDictModule, lookup) -> D.Distribution:
-    """``module``'s distribution from its parameters, read with ``lookup(key)``."""
-    kwargs = {
-        (name[-1] if isinstance(name, tuple) else name): lookup(key)
-        for name, key in zip(module.dist_keys, module.in_keys)
-    }
-    return module.distribution_class(**kwargs, **module.distribution_kwargs)
 
 
 def _policy_std(dist: D.Distribution) -> torch.Tensor:
@@ -205,7 +177,7 @@ class KLToInverseModelLoss(LossModule):
         # evaluated directly on tensors, which is several times cheaper than the TensorDict route.
         own = {id(p) for p in actor_network.parameters()}
         shared = all(id(p) in own for p in self.actor_network_params.values(True, True))
-        self._fast_policy = _tensor_path(actor_network) if shared else None
+        self._fast_policy = two_stage_actor(actor_network) if shared else None
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -251,7 +223,7 @@ class KLToInverseModelLoss(LossModule):
         idm = self.inverse_model
         with torch.no_grad():
             if self._has_teacher_params(tensordict):
-                return _build_distribution(idm.module[-1], tensordict.get)
+                return build_distribution(idm.module[-1], tensordict.get)
             return idm.get_dist(self._module_inputs(tensordict))
 
     def _policy(self, tensordict: TensorDictBase) -> D.Distribution:
@@ -259,7 +231,7 @@ class KLToInverseModelLoss(LossModule):
             params, dist = self._fast_policy
             out = params.module(tensordict.get(self.tensor_keys.observation))
             values = dict(zip(params.out_keys, out if isinstance(out, tuple) else (out,)))
-            return _build_distribution(dist, values.__getitem__)
+            return build_distribution(dist, values.__getitem__)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             return self.actor_network.get_dist(self._module_inputs(tensordict))
 
@@ -294,8 +266,43 @@ class KLToInverseModelLoss(LossModule):
             return torch.ones((), device=self.coef.device)
         return (2 * _policy_std(pi).pow(2)).mean().detach()
 
+    # ------------------------------------------------------------------ tensor path
+    def tensor_inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
+        """``(observation, teacher loc, teacher scale)`` for :meth:`forward_tensors`, or ``None``.
+
+        The tensor path needs an expert set annotated by :meth:`annotate_teacher`, a one-component
+        IDM, a two-stage diagonal-Gaussian policy sharing its parameters with the loss, and the
+        closed-form estimator (``"auto"`` or ``"analytic"``).
+        """
+        if self._fast_policy is None or self.estimator == "mc" or not self._has_teacher_params(tensordict):
+            return None
+        if any(key in tensordict.keys(True) for key in self._loss_mask_keys()):
+            return None
+        teacher = diagonal_normal_keys(self.inverse_model.module[-1])
+        if teacher is None or diagonal_normal_keys(self._fast_policy[1]) is None:
+            return None
+        return (tensordict.get(self.tensor_keys.observation), *(tensordict.get(key) for key in teacher))
+
+    def forward_tensors(
+        self, observation: torch.Tensor, teacher_loc: torch.Tensor, teacher_scale: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`forward` on tensors (see :meth:`tensor_inputs`); returns its entries as a dict."""
+        params, dist = self._fast_policy
+        out = params.module(observation)
+        values = dict(zip(params.out_keys, out if isinstance(out, tuple) else (out,)))
+        loc_key, scale_key = diagonal_normal_keys(dist)
+        loc, scale = values[loc_key], values[scale_key]
+        pair = (teacher_loc, teacher_scale, loc, scale)
+        kl = diagonal_normal_kl(*pair) if self.direction == "forward" else diagonal_normal_kl(*pair[2:], *pair[:2])
+        weight = torch.ones((), device=self.coef.device) if self.weight == "none" else (2 * scale.pow(2)).mean().detach()
+        loss = self._reduce_loss(self.coef * weight * kl)
+        return {"loss_kl_idm": loss, "kl_idm": kl.mean().detach(), "kl_idm_weight": weight}
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = self.tensor_inputs(tensordict)
+        if inputs is not None:
+            return TensorDict(self.forward_tensors(*inputs), batch_size=[])
         p_idm = self._teacher(tensordict)
         pi = self._policy(tensordict)
         kl = self._kl(p_idm, pi)

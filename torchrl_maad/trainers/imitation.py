@@ -103,6 +103,16 @@ class _Clock:
         self.last = now
 
 
+def _tensor_inputs(loss: nn.Module, data: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
+    """``loss``'s tensor-path columns for ``data`` (``LeanClipPPOLoss``, ``KLToInverseModelLoss``), if any.
+
+    Minibatches are then indexed out of a few tensors instead of a TensorDict, and the loss skips
+    its TensorDict machinery; the values are the same (tested against the TensorDict forward).
+    """
+    tensor_inputs = getattr(loss, "tensor_inputs", None)
+    return None if tensor_inputs is None else tensor_inputs(data)
+
+
 class ImitationTrainer:
     """Collect; update the normaliser; train the IDM; surrogate rewards; GAE; PPO (+ regulariser); D.
 
@@ -173,7 +183,9 @@ class ImitationTrainer:
         self._next_checkpoint = config.checkpoint_every_frames
         self._base_lr = [g["lr"] for g in ppo.actor_optimizer.param_groups]
         self._regularizer_data = regularizer.expert_data if regularizer is not None else None
+        self._regularizer_columns: tuple[torch.Tensor, ...] | None = None
         self._surrogate_carry: torch.Tensor | None = None
+        self._params_cache: tuple[list, list] | None = None
 
     # ------------------------------------------------------------------ the loop
     def train(self) -> History:
@@ -226,6 +238,7 @@ class ImitationTrainer:
             prepare = self.regularizer.prepare
             data = self.regularizer.expert_data
             self._regularizer_data = data if prepare is None else prepare(data)
+            self._regularizer_columns = _tensor_inputs(self.regularizer.loss, self._regularizer_data)
         agent_batch = batch
         if self.reward is not None:
             with torch.no_grad():
@@ -255,7 +268,7 @@ class ImitationTrainer:
     def _ppo_update(self, batch: TensorDictBase) -> dict[str, float]:
         cfg, ppo = self.config, self.ppo
         self._anneal()
-        sums: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}
         count = 0
         for _ in range(cfg.ppo_epochs):
             with torch.no_grad():
@@ -264,46 +277,62 @@ class ImitationTrainer:
             if cfg.standardize_advantage:
                 adv = flat.get("advantage")
                 flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+            columns = _tensor_inputs(ppo.loss, flat)
             for index in torch.randperm(flat.batch_size.numel()).split(cfg.minibatch_size):
-                out = self._minibatch_step(flat[index])
-                for k, v in out.items():
-                    sums[k] = sums.get(k, 0.0) + v
+                if columns is not None:
+                    out = ppo.loss.forward_tensors(*(c[index] for c in columns))
+                else:
+                    out = ppo.loss(flat[index])
+                for k, v in self._minibatch_step(out).items():
+                    sums[k] = sums[k] + v if k in sums else v
                 count += 1
-        return {f"ppo/{k}": v / count for k, v in sums.items()}
+        # One synchronisation for all the logged scalars, not one per minibatch.
+        return {f"ppo/{k}": v.item() / count for k, v in sums.items()}
 
     def _ppo_keys(self, batch: TensorDictBase) -> list:
         # Only what ClipPPOLoss reads: indexing fewer entries per minibatch is cheaper.
         keys = {*self.ppo.loss.in_keys, "advantage", "value_target", "state_value"}
         return [k for k in keys if k in batch.keys(include_nested=True)]
 
-    def _regularizer_batch(self, size: int | None) -> TensorDictBase:
-        data = self._regularizer_data
-        if size is None or size >= data.batch_size.numel():
-            return data
-        return data[torch.randint(data.batch_size.numel(), (size,), device=data.device)]
+    def _regularizer_term(self) -> dict[str, torch.Tensor]:
+        """The regulariser's loss entries on a random expert minibatch (the whole set if ``None``)."""
+        cfg = self.config
+        size = cfg.kl_batch_size if self.method.regularizer == "kl_idm" else cfg.bc_batch_size
+        data, columns = self._regularizer_data, self._regularizer_columns
+        n = data.batch_size.numel()
+        index = None if size is None or size >= n else torch.randint(n, (size,), device=data.device)
+        if columns is not None:
+            return self.regularizer.loss.forward_tensors(*(c if index is None else c[index] for c in columns))
+        return self.regularizer.loss(data if index is None else data[index])
 
-    def _minibatch_step(self, minibatch: TensorDictBase) -> dict[str, float]:
+    def _minibatch_step(self, out) -> dict[str, torch.Tensor]:
+        """One gradient step on PPO's loss entries ``out`` plus the regulariser; detached logs."""
         ppo, cfg = self.ppo, self.config
-        out = ppo.loss(minibatch)
         loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        logs = {k: v.item() for k, v in out.items() if v.numel() == 1}
+        logs = {k: v.detach() for k, v in out.items() if v.numel() == 1}
         if self.regularizer is not None:
-            size = cfg.kl_batch_size if self.method.regularizer == "kl_idm" else cfg.bc_batch_size
-            reg = self.regularizer.loss(self._regularizer_batch(size))
+            reg = self._regularizer_term()
             term = reg[self.regularizer.loss_key]
             if self.method.regularizer == "bc":
                 term = cfg.bc_coef * term
             loss = loss + term
-            logs.update({k: v.item() for k, v in reg.items() if v.numel() == 1})
+            logs.update({k: v.detach() for k, v in reg.items() if v.numel() == 1})
         ppo.actor_optimizer.zero_grad(set_to_none=True)
         ppo.critic_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm is not None:
-            logs["grad_norm_actor"] = nn.utils.clip_grad_norm_(ppo.actor.parameters(), cfg.max_grad_norm).item()
-            nn.utils.clip_grad_norm_(ppo.critic.parameters(), cfg.max_grad_norm)
+            actor_params, critic_params = self._parameter_lists()
+            logs["grad_norm_actor"] = nn.utils.clip_grad_norm_(actor_params, cfg.max_grad_norm, foreach=True)
+            nn.utils.clip_grad_norm_(critic_params, cfg.max_grad_norm, foreach=True)
         ppo.actor_optimizer.step()
         ppo.critic_optimizer.step()
         return logs
+
+    def _parameter_lists(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        # Cached: walking the module tree for .parameters() twice per minibatch is measurable.
+        if self._params_cache is None:
+            self._params_cache = (list(self.ppo.actor.parameters()), list(self.ppo.critic.parameters()))
+        return self._params_cache
 
     # ------------------------------------------------------------------ discriminator
     def _discriminator_update(self, agent_batch: TensorDictBase) -> dict[str, float]:
