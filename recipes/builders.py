@@ -271,6 +271,7 @@ def trainer_config(cfg) -> TrainerConfig:
         max_grad_norm=cfg.ppo.max_grad_norm,
         anneal_lr=cfg.ppo.anneal_lr,
         standardize_advantage=cfg.ppo.standardize_advantage,
+        recompute_advantage=cfg.ppo.recompute_advantage,
         kl_batch_size=cfg.regularizer.batch_size,
         bc_batch_size=cfg.regularizer.batch_size or 256,
         bc_coef=cfg.bc.coef,

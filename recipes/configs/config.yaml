@@ -40,6 +40,7 @@ ppo:
   max_grad_norm: 0.5          # (paper)
   anneal_lr: true
   standardize_advantage: true
+  recompute_advantage: true   # GAE before every epoch; false: once per rollout (the released code)
   clip_value: null            # e.g. 0.2 for the released code's value clipping
 
 idm:

@@ -1,5 +1,6 @@
 """Every method end to end on a real MuJoCo env for a tiny budget, through the recipe wiring."""
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -337,6 +338,24 @@ def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path,
             assert fast_logs[key] == pytest.approx(slow_logs[key], rel=1e-4, abs=1e-6), key
         for a, b in zip(fast, slow):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    finally:
+        for close in closers:
+            close()
+
+
+@pytest.mark.parametrize("recompute, calls", [(True, 3), (False, 1)])
+def test_advantage_is_recomputed_per_epoch_or_once(recompute, calls, tmp_path, hopper_demos):
+    import train
+
+    cfg = compose_cfg(["method=ppo", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY,
+                       "ppo.epochs=3", f"ppo.recompute_advantage={recompute}"])
+    trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
+    try:
+        batch = next(iter(trainer.collector))
+        gae, seen = trainer.ppo.advantage, []
+        trainer.ppo.advantage = lambda td: (seen.append(1), gae(td))[1]
+        logs = trainer._ppo_update(batch)
+        assert len(seen) == calls and all(math.isfinite(v) for v in logs.values())
     finally:
         for close in closers:
             close()

@@ -31,6 +31,8 @@ class TrainerConfig:
     max_grad_norm: float | None = 0.5
     anneal_lr: bool = True
     standardize_advantage: bool = True
+    recompute_advantage: bool = True
+    """GAE before every epoch (TorchRL's PPO recipes); ``False``: once per rollout (the released code)."""
     kl_batch_size: int | None = 256
     bc_batch_size: int = 256
     bc_coef: float = 1.0
@@ -270,9 +272,10 @@ class ImitationTrainer:
         self._anneal()
         sums: dict[str, torch.Tensor] = {}
         count = 0
-        for _ in range(cfg.ppo_epochs):
-            with torch.no_grad():
-                batch = ppo.advantage(batch)
+        for epoch in range(cfg.ppo_epochs):
+            if epoch == 0 or cfg.recompute_advantage:
+                with torch.no_grad():
+                    batch = ppo.advantage(batch)
             flat = batch.reshape(-1).select(*self._ppo_keys(batch), strict=False)
             if cfg.standardize_advantage:
                 adv = flat.get("advantage")
