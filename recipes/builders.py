@@ -284,3 +284,104 @@ def trainer_config(cfg) -> TrainerConfig:
         checkpoint_every_frames=cfg.checkpoint.every_frames,
     )
 
+
+
+# ---------------------------------------------------------------------- method=sac (experts only)
+def build_sac_actor(cfg, obs_dim: int, act_dim: int, action_spec, device):
+    """The SAC run's tanh-Gaussian actor, from its config (also what make_demos rebuilds)."""
+    from torchrl_maad.modules import make_tanh_gaussian_actor
+
+    return make_tanh_gaussian_actor(
+        obs_dim, act_dim, action_spec=action_spec, num_cells=list(cfg.sac.num_cells), scale_lb=cfg.sac.scale_lb,
+        device=device,
+    )
+
+
+def build_sac(cfg: DictConfig, actor, obs_dim: int, act_dim: int, device):
+    """``SACLoss`` (two Q nets, target Q nets, auto-tuned alpha), ``SoftUpdate``, Adams, replay buffer."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.objectives import SACLoss, SoftUpdate
+
+    from torchrl_maad.modules import make_q_network
+    from torchrl_maad.trainers.sac import SACParts
+
+    s = cfg.sac
+    qvalue = make_q_network(obs_dim, act_dim, num_cells=list(s.num_cells), device=device)
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function=s.loss_function,
+        alpha_init=s.alpha_init,
+        fixed_alpha=False,
+        target_entropy="auto",  # -|A|, read from actor.spec
+        delay_qvalue=True,
+    )
+    # TD(0) target r + gamma * (1 - terminated) * V(s'): a time-limit truncation still bootstraps.
+    loss.make_value_estimator(gamma=s.gamma)
+    return SACParts(
+        actor=actor,
+        loss=loss,
+        target_updater=SoftUpdate(loss, tau=s.tau),
+        actor_optimizer=adam(actor.parameters(), lr=s.lr),
+        qvalue_optimizer=adam(list(loss.qvalue_network_params.values(True, True)), lr=s.lr),
+        alpha_optimizer=torch.optim.Adam([loss.log_alpha], lr=s.lr),
+        replay_buffer=ReplayBuffer(storage=LazyTensorStorage(s.buffer_size, device=device)),
+    )
+
+
+def build_sac_collector(cfg, actor, device, *, resuming: bool = False) -> Collector:
+    """Random actions for the first ``sac.init_random_frames`` frames of a fresh run; a resumed
+    run (its buffer is not checkpointed) refills with the current policy instead."""
+    s = cfg.sac
+    env = make_env(cfg.env.id, num_envs=s.num_envs, seed=cfg.seed)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=s.frames_per_batch,
+        total_frames=-1,
+        init_random_frames=0 if resuming else s.init_random_frames,
+        policy_device=device,
+        env_device="cpu",
+        storing_device=device,
+    )
+    collector.set_seed(cfg.seed)
+    return collector
+
+
+def sac_config(cfg):
+    from torchrl_maad.trainers.sac import SACConfig
+
+    s = cfg.sac
+    return SACConfig(
+        total_frames=cfg.collector.total_frames,
+        init_random_frames=s.init_random_frames,
+        batch_size=s.batch_size,
+        updates_per_batch=s.updates_per_batch,
+        eval_every_frames=cfg.eval.every_frames,
+        eval_episodes=cfg.eval.episodes,
+        final_eval_episodes=cfg.eval.final_episodes,
+        eval_max_steps=cfg.eval.max_steps,
+        checkpoint_every_frames=cfg.checkpoint.every_frames,
+    )
+
+
+def build_sac_trainer(cfg, out: Path, *, evaluate: bool = True):
+    """The SAC expert trainer, wired; returns it and what to close afterwards."""
+    from torchrl_maad.trainers.sac import SACTrainer
+
+    device = torch.device(cfg.device)
+    probe = make_env(cfg.env.id)
+    obs_dim, act_dim = env_dims(probe)
+    action_spec = probe.action_spec_unbatched
+    probe.close()
+    actor = build_sac_actor(cfg, obs_dim, act_dim, action_spec, device)
+    parts = build_sac(cfg, actor, obs_dim, act_dim, device)
+    collector = build_sac_collector(cfg, actor, device, resuming=bool(cfg.resume))
+    eval_env = make_env(cfg.env.id, num_envs=cfg.eval.num_envs, seed=cfg.seed + 10_000) if evaluate else None
+    trainer = SACTrainer(
+        collector, parts, sac_config(cfg), eval_env=eval_env, logger=build_logger(cfg, out), output_dir=out,
+        progress=cfg.progress, title=f"sac on {cfg.env.id} (seed {cfg.seed})",
+    )
+    closers = [collector.shutdown] + ([eval_env.close] if eval_env is not None else [])
+    return trainer, closers

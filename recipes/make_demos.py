@@ -1,4 +1,4 @@
-"""Roll out a trained expert into the demo format: ``python recipes/make_demos.py <ppo run dir>``.
+"""Roll out a trained expert into the demo format: ``python recipes/make_demos.py <ppo or sac run dir>``.
 
 Writes ``N`` episodes (default 16 x up to 1000 steps) of the expert, plus the return of a uniform
 random policy over ``random_episodes`` episodes, into one ``torchrl_maad.data`` file.
@@ -34,13 +34,28 @@ def checkpoint_file(run_dir: Path, which: str) -> Path:
     return best if which == "best" and best.exists() else run_dir / "checkpoint.pt"
 
 
+def is_sac(state: dict) -> bool:
+    """Whether a checkpoint comes from the SAC expert trainer (``method=sac``)."""
+    return state.get("method") == "sac"
+
+
 def load_expert(run_dir: Path, which: str = "best", device="cpu"):
+    """The run's config and its actor with the checkpoint's weights (a PPO or a SAC expert).
+
+    A SAC actor is the tanh-Gaussian of ``cfg.sac`` (no normaliser); its deterministic action,
+    used for mean-action demos, is the squashed mean ``tanh(loc)``.
+    """
     cfg = OmegaConf.load(run_dir / "config.yaml")
     state = ckpt.load(checkpoint_file(run_dir, which), map_location=device)
     cfg.training = {"frames": state["frames"], "wall_clock_s": state.get("elapsed")}
     env = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(env)
+    action_spec = env.action_spec_unbatched
     env.close()
+    if is_sac(state):
+        actor = builders.build_sac_actor(cfg, obs_dim, act_dim, action_spec, device)
+        actor.load_state_dict(state["actor"])
+        return cfg, actor
     normalizer, actor, _ = builders.build_networks(cfg, obs_dim, act_dim, device)
     normalizer.load_state_dict(state["normalizer"])
     actor.load_state_dict(state["actor"])
@@ -65,6 +80,23 @@ def export_policy(run_dir: Path, which: str, path: Path, demos: ExpertDemos) -> 
     cfg = OmegaConf.load(run_dir / "config.yaml")
     state = ckpt.load(checkpoint_file(run_dir, which))
     m = demos.metadata
+    if is_sac(state):
+        s = cfg.sac
+        return ckpt.save_atomic(
+            {
+                "env_id": cfg.env.id,
+                "method": "sac",
+                # Rebuild with torchrl_maad.modules.make_tanh_gaussian_actor(obs_dim, act_dim,
+                # action_spec=env.action_spec_unbatched, num_cells=..., scale_lb=...): ReLU MLP, TanhNormal.
+                "policy": {"kind": "tanh_gaussian", "num_cells": list(s.num_cells), "scale_lb": s.scale_lb},
+                "actor": state["actor"],
+                "normalizer": None,  # SAC reads raw observations
+                "frames": state["frames"],
+                "expert_return_mean": m.expert_return_mean,
+                "expert_return_std": m.expert_return_std,
+            },
+            path,
+        )
     return ckpt.save_atomic(
         {
             "env_id": cfg.env.id,
@@ -81,7 +113,7 @@ def export_policy(run_dir: Path, which: str, path: Path, demos: ExpertDemos) -> 
 
 def main(argv=None) -> Path:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run", type=Path, help="a ppo run directory (config.yaml + checkpoint.pt)")
+    p.add_argument("run", type=Path, help="a ppo or sac run directory (config.yaml + checkpoint.pt)")
     p.add_argument("--out", type=Path, default=None, help="demo file (default demos/<env id>.npz)")
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--max-steps", type=int, default=1000)
@@ -107,7 +139,8 @@ def main(argv=None) -> Path:
                "drop_rule": "none: every rolled-out episode is kept", "source_run": str(args.run),
                "checkpoint": checkpoint_file(args.run, args.checkpoint).name,
                "expert_training_frames": cfg.training.frames,
-               "expert_training_wall_clock_s": cfg.training.wall_clock_s},
+               "expert_training_wall_clock_s": cfg.training.wall_clock_s,
+               **({"expert_method": "sac"} if cfg.method.name == "sac" else {})},
     )
     out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
     path = demos.save(out)

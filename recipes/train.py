@@ -3,6 +3,7 @@
 Examples::
 
     python recipes/train.py method=ppo env=hopper                      # an expert on the env reward
+    python recipes/train.py method=sac env=walker-walk                 # an off-policy (SAC) expert
     python recipes/train.py method=maad-ail env=hopper demos=demos/Hopper-v5.npz
     python recipes/train.py -m method=maad-ail,gaifo seed=0,1,2        # a Hydra multirun sweep
     python recipes/train.py resume=outputs/<run dir>                   # continue a run
@@ -42,6 +43,8 @@ def output_directory(cfg: DictConfig) -> Path:
 def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple[ImitationTrainer, list]:
     """Everything an online recipe needs, wired; returns the trainer and what to close afterwards."""
     method = get_method(cfg.method.name)
+    if method.learner == "sac":
+        return builders.build_sac_trainer(cfg, out, evaluate=evaluate)
     device = torch.device(cfg.device)
     probe = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(probe)

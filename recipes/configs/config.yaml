@@ -43,6 +43,21 @@ ppo:
   recompute_advantage: true   # GAE before every epoch; false: once per rollout (the released code)
   clip_value: null            # e.g. 0.2 for the released code's value clipping
 
+sac:                          # method=sac only: an off-policy expert on the env reward (TorchRL sota SAC)
+  num_envs: 4                 # envs stepped together by the collector
+  frames_per_batch: 1000      # env frames per collector batch, all envs together
+  init_random_frames: 10_000  # uniform random actions first; no gradient step before the buffer holds these
+  buffer_size: 1_000_000      # replay capacity (FIFO); not checkpointed, refilled on resume
+  batch_size: 256
+  updates_per_batch: null     # gradient steps per batch; null: one per collected frame (UTD 1)
+  lr: 3.0e-4                  # Adam, for the actor, the Q nets and alpha
+  tau: 0.005                  # SoftUpdate of the target Q nets
+  gamma: 0.99
+  num_cells: [256, 256]       # actor and Q nets (ReLU MLPs)
+  alpha_init: 1.0             # initial entropy coefficient (tuned to the target entropy -|A|)
+  loss_function: l2           # Q regression loss: l2 | smooth_l1 | l1
+  scale_lb: 0.1               # floor on the actor's std (TanhNormal before squashing)
+
 idm:
   num_components: 1           # K (paper)
   num_cells: [128]            # (paper)

@@ -6,7 +6,7 @@ import torch
 
 from torchrl_maad.data import load_demos
 from torchrl_maad.envs import make_env
-from torchrl_maad.modules import RunningObservationNorm, make_gaussian_actor
+from torchrl_maad.modules import RunningObservationNorm, make_gaussian_actor, make_tanh_gaussian_actor
 from torchrl_maad.trainers import checkpoint as ckpt
 
 DEMOS = sorted((Path(__file__).resolve().parents[2] / "demos").glob("*.npz"))
@@ -40,11 +40,18 @@ def test_committed_expert_policy_loads(path):
     state = ckpt.load(policy_file)
     demos = load_demos(path)
     obs_dim, act_dim = demos.metadata.observation_shape[0], demos.metadata.action_shape[0]
-    norm = RunningObservationNorm(obs_dim)
-    norm.load_state_dict(state["normalizer"])
     p = state["policy"]
-    actor = make_gaussian_actor(obs_dim, act_dim, num_cells=p["num_cells"], layer_norm=p["layer_norm"],
-                                init_std=p["init_std"], normalizer=norm)
+    if state.get("method") == "sac":
+        env = make_env(demos.metadata.env_id)
+        spec = env.action_spec_unbatched
+        env.close()
+        actor = make_tanh_gaussian_actor(obs_dim, act_dim, action_spec=spec, num_cells=p["num_cells"],
+                                         scale_lb=p["scale_lb"])
+    else:
+        norm = RunningObservationNorm(obs_dim)
+        norm.load_state_dict(state["normalizer"])
+        actor = make_gaussian_actor(obs_dim, act_dim, num_cells=p["num_cells"], layer_norm=p["layer_norm"],
+                                    init_std=p["init_std"], normalizer=norm)
     actor.load_state_dict(state["actor"])
     with torch.no_grad():
         out = actor.get_dist(demos.observations()[:8]).mean

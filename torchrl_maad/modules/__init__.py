@@ -8,6 +8,7 @@ from torchrl_maad.modules.policies import (
     make_mlp,
     make_value_network,
 )
+from torchrl_maad.modules.sac import QValueNet, make_q_network, make_tanh_gaussian_actor
 
 __all__ = [
     "Discriminator",
@@ -16,8 +17,11 @@ __all__ = [
     "InverseDynamicsModel",
     "MixtureDensityNetwork",
     "NormalizedInput",
+    "QValueNet",
     "RunningObservationNorm",
     "make_gaussian_actor",
     "make_mlp",
+    "make_q_network",
+    "make_tanh_gaussian_actor",
     "make_value_network",
 ]

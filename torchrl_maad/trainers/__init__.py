@@ -14,6 +14,7 @@ from torchrl_maad.trainers.inverse_dynamics import (
 )
 from torchrl_maad.trainers.methods import METHODS, Method, get_method
 from torchrl_maad.trainers.offline import behavior_cloning, relabel_with_inverse_model
+from torchrl_maad.trainers.sac import SACConfig, SACParts, SACTrainer
 
 __all__ = [
     "AdversarialParts",
@@ -25,6 +26,9 @@ __all__ = [
     "Method",
     "PPOParts",
     "RegularizerParts",
+    "SACConfig",
+    "SACParts",
+    "SACTrainer",
     "TrainerConfig",
     "behavior_cloning",
     "evaluate_policy",

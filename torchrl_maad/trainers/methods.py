@@ -19,6 +19,8 @@ class Method:
         discriminator_inputs (str): ``"ss"`` for D(s, s'), ``"sa"`` for D(s, a).
         uses_expert_actions (bool): whether the method may read the demos' actions.
         online (bool): whether it interacts with the env (PPO-based) or trains offline.
+        learner (str): the RL algorithm that updates the policy: ``"ppo"`` (every method of the
+            paper) or ``"sac"`` (the off-policy expert trainer, env reward only).
     """
 
     name: str
@@ -27,6 +29,7 @@ class Method:
     discriminator_inputs: Literal["ss", "sa"] = "ss"
     uses_expert_actions: bool = False
     online: bool = True
+    learner: Literal["ppo", "sac"] = "ppo"
 
     @property
     def needs_idm(self) -> bool:
@@ -34,13 +37,14 @@ class Method:
 
     @property
     def needs_demos(self) -> bool:
-        return self.name != "ppo"
+        return self.reward != "env"
 
 
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("ppo", "env"),
+        Method("sac", "env", learner="sac"),
         Method("maad-ail", "adversarial", "kl_idm"),
         Method("gaifo", "adversarial"),
         Method("maad-tm", "trajectory_matching", "kl_idm"),
