@@ -1,7 +1,6 @@
 from torchrl_maad.trainers.evaluation import evaluate_policy, normalized_return
 from torchrl_maad.trainers.imitation import (
     AdversarialParts,
-    History,
     ImitationTrainer,
     PPOParts,
     RegularizerParts,
@@ -12,6 +11,7 @@ from torchrl_maad.trainers.inverse_dynamics import (
     InverseDynamicsTrainer,
     r2_score,
 )
+from torchrl_maad.trainers.loop import History, OnlineTrainer, episode_stats
 from torchrl_maad.trainers.methods import METHODS, Method, get_method
 from torchrl_maad.trainers.offline import behavior_cloning, relabel_with_inverse_model
 from torchrl_maad.trainers.sac import SACConfig, SACParts, SACTrainer
@@ -23,6 +23,7 @@ __all__ = [
     "InverseDynamicsStats",
     "InverseDynamicsTrainer",
     "METHODS",
+    "OnlineTrainer",
     "Method",
     "PPOParts",
     "RegularizerParts",
@@ -31,6 +32,7 @@ __all__ = [
     "SACTrainer",
     "TrainerConfig",
     "behavior_cloning",
+    "episode_stats",
     "evaluate_policy",
     "get_method",
     "normalized_return",

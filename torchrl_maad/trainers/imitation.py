@@ -1,22 +1,19 @@
 """Algorithm 1 of the paper as one readable loop, shared by PPO experts, MAAD and the ILO baselines."""
 from __future__ import annotations
 
-import json
-import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
-from tqdm import tqdm
 
 from torchrl_maad.trainers import checkpoint as ckpt
-from torchrl_maad.trainers.evaluation import evaluate_policy, normalized_return
 from torchrl_maad.trainers.inverse_dynamics import InverseDynamicsTrainer
+from torchrl_maad.trainers.loop import History, OnlineTrainer, episode_stats
 from torchrl_maad.trainers.methods import Method
 
 
@@ -83,16 +80,6 @@ class RegularizerParts:
     """Run on ``expert_data`` once per iteration, after the IDM update (e.g. caching the teacher)."""
 
 
-@dataclass
-class History:
-    """Evaluation results over training (also written to ``eval.csv`` and plotted)."""
-
-    frames: list[int] = field(default_factory=list)
-    mean_action_return: list[float] = field(default_factory=list)
-    sampled_return: list[float] = field(default_factory=list)
-    normalized_return: list[float] = field(default_factory=list)
-
-
 class _Clock:
     """Writes the seconds since the previous lap into ``logs[name]``."""
 
@@ -115,7 +102,7 @@ def _tensor_inputs(loss: nn.Module, data: TensorDictBase) -> tuple[torch.Tensor,
     return None if tensor_inputs is None else tensor_inputs(data)
 
 
-class ImitationTrainer:
+class ImitationTrainer(OnlineTrainer):
     """Collect; update the normaliser; train the IDM; surrogate rewards; GAE; PPO (+ regulariser); D.
 
     Args:
@@ -161,74 +148,31 @@ class ImitationTrainer:
         progress: bool = True,
         title: str | None = None,
     ) -> None:
+        self._init_run(method.name, collector, config, eval_env=eval_env, logger=logger, output_dir=output_dir,
+                       reference_returns=reference_returns, progress=progress, title=title)
         self.method = method
-        self.title = title or method.name
-        self.collector = collector
         self.normalizer = normalizer
         self.ppo = ppo
-        self.config = config
         self.reward = reward
         self.reward_key = reward_key
         self.adversarial = adversarial
         self.regularizer = regularizer
-        self.eval_env = eval_env
-        self.logger = logger
-        self.output_dir = Path(output_dir)
-        self.reference_returns = reference_returns
         self.reward_state = reward_state
-        self.progress = progress
-        self.frames = 0
-        self.iteration = 0
-        self.elapsed = 0.0  # wall-clock seconds of training, summed over resumed sessions
-        self.history = History()
-        self._next_eval = config.eval_every_frames
-        self._next_checkpoint = config.checkpoint_every_frames
         self._base_lr = [g["lr"] for g in ppo.actor_optimizer.param_groups]
         self._regularizer_data = regularizer.expert_data if regularizer is not None else None
         self._regularizer_columns: tuple[torch.Tensor, ...] | None = None
         self._surrogate_carry: torch.Tensor | None = None
         self._params_cache: tuple[list, list] | None = None
 
-    # ------------------------------------------------------------------ the loop
-    def train(self) -> History:
-        bar = tqdm(total=self.config.total_frames, initial=self.frames, unit="frames", disable=not self.progress,
-                   dynamic_ncols=True, desc=self.method.name)
-        if self.frames == 0 and self.eval_env is not None:
-            self._log(self.evaluate(self.config.eval_episodes))  # the starting point of the curve
-        start, start_frames, start_elapsed = time.perf_counter(), self.frames, self.elapsed
-        collect_start = start
-        try:
-            for batch in self.collector:
-                collect_time = time.perf_counter() - collect_start
-                logs = self._iteration(batch)
-                logs["time/collect"] = collect_time
-                self.elapsed = start_elapsed + time.perf_counter() - start
-                fps = (self.frames - start_frames) / max(time.perf_counter() - start, 1e-9)
-                logs["time/fps"] = fps
-                self._maybe_evaluate(logs)
-                self._log(logs)
-                bar.update(batch.batch_size.numel())
-                bar.set_postfix(self._postfix(logs, fps), refresh=False)
-                if self.frames >= self._next_checkpoint:
-                    self.save_checkpoint()
-                    self._next_checkpoint += self.config.checkpoint_every_frames
-                if self.frames >= self.config.total_frames:
-                    break
-                collect_start = time.perf_counter()
-        except BaseException:
-            # Keep what was learned: a crash or Ctrl-C leaves a resumable checkpoint behind.
-            self.save_checkpoint()
-            raise
-        finally:
-            bar.close()
-        self.save_checkpoint()
-        self.final_evaluation()
-        return self.history
+    # ------------------------------------------------------------------ one iteration
+    @property
+    def policy(self) -> nn.Module:
+        return self.ppo.actor
 
     def _iteration(self, batch: TensorDictBase) -> dict[str, float]:
         self.iteration += 1
         self.frames += batch.batch_size.numel()
-        logs = self._episode_stats(batch)
+        logs = episode_stats(batch)
         clock = _Clock(logs)
         self.normalizer.update(batch.get("observation"))
         if self.regularizer is not None and self.regularizer.idm_trainer is not None:
@@ -360,16 +304,6 @@ class ImitationTrainer:
         return {f"discriminator/{k}": v / count for k, v in sums.items()}
 
     # ------------------------------------------------------------------ bookkeeping
-    def _episode_stats(self, batch: TensorDictBase) -> dict[str, float]:
-        done = batch.get(("next", "done"))
-        if "episode_reward" not in batch.get("next").keys() or not done.any():
-            return {}
-        returns = batch.get(("next", "episode_reward"))[done]
-        logs = {"train/episode_return": returns.mean().item()}
-        if "step_count" in batch.get("next").keys():
-            logs["train/episode_length"] = batch.get(("next", "step_count"))[done].float().mean().item()
-        return logs
-
     def _surrogate_returns(self, batch: TensorDictBase) -> list[float]:
         """Returns, under the surrogate reward, of the episodes that end in ``batch``.
 
@@ -395,75 +329,6 @@ class ImitationTrainer:
             carry[i] = total + cums[-1].item() - previous
         self._surrogate_carry = carry if batch.ndim == 2 else None
         return finished
-
-    def _maybe_evaluate(self, logs: dict) -> None:
-        if self.eval_env is None or self.frames < self._next_eval:
-            return
-        while self._next_eval <= self.frames:
-            self._next_eval += self.config.eval_every_frames
-        logs.update(self.evaluate(self.config.eval_episodes))
-
-    def evaluate(self, episodes: int, prefix: str = "eval") -> dict[str, float]:
-        """Returns with the mean action and with sampled actions (the original evaluated sampled)."""
-        actor, cfg = self.ppo.actor, self.config
-        mean_ret = evaluate_policy(self.eval_env, actor, episodes=episodes, deterministic=True, max_steps=cfg.eval_max_steps)
-        sampled = evaluate_policy(self.eval_env, actor, episodes=episodes, deterministic=False, max_steps=cfg.eval_max_steps)
-        logs = {
-            f"{prefix}/return_mean_action": float(mean_ret.mean()),
-            f"{prefix}/return_mean_action_std": float(mean_ret.std()),
-            f"{prefix}/return_sampled": float(sampled.mean()),
-        }
-        norm = math.nan
-        if self.reference_returns is not None:
-            norm = normalized_return(float(mean_ret.mean()), *self.reference_returns)
-            logs[f"{prefix}/normalized_return"] = norm
-            logs[f"{prefix}/normalized_return_sampled"] = normalized_return(float(sampled.mean()), *self.reference_returns)
-        if prefix == "eval":
-            h = self.history
-            h.frames.append(self.frames)
-            h.mean_action_return.append(float(mean_ret.mean()))
-            h.sampled_return.append(float(sampled.mean()))
-            h.normalized_return.append(norm)
-            self._write_history()
-            if float(mean_ret.mean()) >= max(h.mean_action_return):
-                # PPO's return can fall late in training: keep the best evaluated policy too.
-                ckpt.save_atomic(self.state_dict(), self.output_dir / "best.pt")
-        return logs
-
-    def final_evaluation(self) -> dict[str, float]:
-        if self.eval_env is None:
-            return {}
-        logs = self.evaluate(self.config.final_eval_episodes, prefix="final")
-        self._log(logs)
-        summary = {"frames": self.frames, "wall_clock_s": round(self.elapsed, 1), **logs}
-        (self.output_dir / "final.json").write_text(json.dumps(summary, indent=2))
-        return logs
-
-    def _write_history(self) -> None:
-        from torchrl_maad.analysis.plots import plot_learning_curve
-
-        h = self.history
-        self.output_dir.mkdir(parents=True, exist_ok=True)
-        rows = ["frames,return_mean_action,return_sampled,normalized_return"]
-        rows += [f"{f},{m},{s},{n}" for f, m, s, n in zip(h.frames, h.mean_action_return, h.sampled_return, h.normalized_return)]
-        (self.output_dir / "eval.csv").write_text("\n".join(rows) + "\n")
-        plot_learning_curve(h, self.output_dir / "learning_curve.png", title=self.title,
-                            reference_returns=self.reference_returns)
-
-    def _log(self, logs: dict[str, float]) -> None:
-        if self.logger is None:
-            return
-        for name, value in logs.items():
-            if value is not None and np.isfinite(value):
-                self.logger.log_scalar(name, float(value), step=self.frames)
-
-    @staticmethod
-    def _postfix(logs: dict, fps: float) -> dict:
-        post = {"fps": f"{fps:.0f}"}
-        for key, name in (("eval/return_mean_action", "eval"), ("train/episode_return", "ret")):
-            if key in logs:
-                post[name] = f"{logs[key]:.1f}"
-        return post
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
@@ -512,6 +377,3 @@ class ImitationTrainer:
         if self.reward_state is not None and "reward" in state:
             self.reward_state[1](state["reward"])
         ckpt.set_rng_state(state["rng"])
-
-    def save_checkpoint(self) -> Path:
-        return ckpt.save_atomic(self.state_dict(), self.output_dir / "checkpoint.pt")

@@ -11,21 +11,16 @@ same columns, ``best.pt``, ``checkpoint.pt``, ``learning_curve.png``, ``final.js
 """
 from __future__ import annotations
 
-import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from tqdm import tqdm
 
 from torchrl_maad.trainers import checkpoint as ckpt
-from torchrl_maad.trainers.evaluation import evaluate_policy, normalized_return
-from torchrl_maad.trainers.imitation import History
+from torchrl_maad.trainers.loop import History, OnlineTrainer, episode_stats
 
 __all__ = ["SACConfig", "SACParts", "SACTrainer", "TRANSITION_KEYS"]
 
@@ -100,7 +95,7 @@ class SACParts:
     replay_buffer: object
 
 
-class SACTrainer:
+class SACTrainer(OnlineTrainer):
     """Collect a batch; store it in the replay buffer; ``updates_per_batch`` SAC steps; evaluate.
 
     Each gradient step samples ``batch_size`` transitions, backpropagates
@@ -156,65 +151,25 @@ class SACTrainer:
         progress: bool = True,
         title: str | None = None,
     ) -> None:
-        self.collector = collector
+        self._init_run(self.method_name, collector, config, eval_env=eval_env, logger=logger, output_dir=output_dir,
+                       reference_returns=reference_returns, progress=progress, title=title)
         self.parts = parts
-        self.config = config
-        self.eval_env = eval_env
-        self.logger = logger
-        self.output_dir = Path(output_dir)
-        self.reference_returns = reference_returns
-        self.progress = progress
-        self.title = title or self.method_name
-        self.frames = 0
-        self.iteration = 0
         self.updates = 0  # gradient steps, summed over resumed sessions
-        self.elapsed = 0.0  # wall-clock seconds of training, summed over resumed sessions
-        self.history = History()
-        self._next_eval = config.eval_every_frames
-        self._next_checkpoint = config.checkpoint_every_frames
 
-    # ------------------------------------------------------------------ the loop
-    def train(self) -> History:
-        cfg = self.config
-        bar = tqdm(total=cfg.total_frames, initial=self.frames, unit="frames", disable=not self.progress,
-                   dynamic_ncols=True, desc=self.method_name)
-        if self.frames == 0 and self.eval_env is not None:
-            self._log(self.evaluate(cfg.eval_episodes))  # the starting point of the curve
-        start, start_frames, start_elapsed = time.perf_counter(), self.frames, self.elapsed
-        collect_start = start
-        try:
-            for batch in self.collector:
-                collect_time = time.perf_counter() - collect_start
-                logs = self._iteration(batch)
-                logs["time/collect"] = collect_time
-                self.elapsed = start_elapsed + time.perf_counter() - start
-                fps = (self.frames - start_frames) / max(time.perf_counter() - start, 1e-9)
-                logs["time/fps"] = fps
-                self._maybe_evaluate(logs)
-                self._log(logs)
-                bar.update(batch.batch_size.numel())
-                bar.set_postfix(self._postfix(logs, fps), refresh=False)
-                if self.frames >= self._next_checkpoint:
-                    self.save_checkpoint()
-                    while self._next_checkpoint <= self.frames:
-                        self._next_checkpoint += cfg.checkpoint_every_frames
-                if self.frames >= cfg.total_frames:
-                    break
-                collect_start = time.perf_counter()
-        except BaseException:
-            # Keep what was learned: a crash or Ctrl-C leaves a resumable checkpoint behind.
-            self.save_checkpoint()
-            raise
-        finally:
-            bar.close()
-        self.save_checkpoint()
-        self.final_evaluation()
-        return self.history
+    postfix_keys = OnlineTrainer.postfix_keys + (("sac/alpha", "alpha", ".3f"), ("time/updates_per_s", "upd/s", ".0f"))
 
+    @property
+    def policy(self) -> nn.Module:
+        return self.parts.actor
+
+    def _summary(self) -> dict:
+        return {"updates": self.updates}
+
+    # ------------------------------------------------------------------ one iteration
     def _iteration(self, batch: TensorDictBase) -> dict[str, float]:
         self.iteration += 1
         self.frames += batch.batch_size.numel()
-        logs = _episode_stats(batch)
+        logs = episode_stats(batch)
         tic = time.perf_counter()
         buffer = self.parts.replay_buffer
         buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
@@ -251,83 +206,6 @@ class SACTrainer:
                 value = value.detach()
                 sums[key] = sums[key] + value if key in sums else value
         return {f"sac/{k}": v.item() / num_updates for k, v in sums.items()}
-
-    # ------------------------------------------------------------------ evaluation
-    def _maybe_evaluate(self, logs: dict) -> None:
-        if self.eval_env is None or self.frames < self._next_eval:
-            return
-        while self._next_eval <= self.frames:
-            self._next_eval += self.config.eval_every_frames
-        tic = time.perf_counter()
-        logs.update(self.evaluate(self.config.eval_episodes))
-        logs["time/eval"] = time.perf_counter() - tic
-
-    def evaluate(self, episodes: int, prefix: str = "eval") -> dict[str, float]:
-        """Returns with the deterministic action ``tanh(loc)`` and with sampled actions."""
-        actor, cfg = self.parts.actor, self.config
-        mean_ret = evaluate_policy(self.eval_env, actor, episodes=episodes, deterministic=True, max_steps=cfg.eval_max_steps)
-        sampled = evaluate_policy(self.eval_env, actor, episodes=episodes, deterministic=False, max_steps=cfg.eval_max_steps)
-        logs = {
-            f"{prefix}/return_mean_action": float(mean_ret.mean()),
-            f"{prefix}/return_mean_action_std": float(mean_ret.std()),
-            f"{prefix}/return_sampled": float(sampled.mean()),
-        }
-        norm = math.nan
-        if self.reference_returns is not None:
-            norm = normalized_return(float(mean_ret.mean()), *self.reference_returns)
-            logs[f"{prefix}/normalized_return"] = norm
-            logs[f"{prefix}/normalized_return_sampled"] = normalized_return(float(sampled.mean()), *self.reference_returns)
-        if prefix == "eval":
-            h = self.history
-            h.frames.append(self.frames)
-            h.mean_action_return.append(float(mean_ret.mean()))
-            h.sampled_return.append(float(sampled.mean()))
-            h.normalized_return.append(norm)
-            self._write_history()
-            if float(mean_ret.mean()) >= max(h.mean_action_return):
-                ckpt.save_atomic(self.state_dict(), self.output_dir / "best.pt")
-        return logs
-
-    def final_evaluation(self) -> dict[str, float]:
-        if self.eval_env is None:
-            return {}
-        logs = self.evaluate(self.config.final_eval_episodes, prefix="final")
-        self._log(logs)
-        summary = {"frames": self.frames, "wall_clock_s": round(self.elapsed, 1), "updates": self.updates, **logs}
-        (self.output_dir / "final.json").write_text(json.dumps(summary, indent=2))
-        return logs
-
-    def _write_history(self) -> None:
-        from torchrl_maad.analysis.plots import plot_learning_curve
-
-        h = self.history
-        self.output_dir.mkdir(parents=True, exist_ok=True)
-        rows = ["frames,return_mean_action,return_sampled,normalized_return"]
-        rows += [f"{f},{m},{s},{n}" for f, m, s, n in zip(h.frames, h.mean_action_return, h.sampled_return, h.normalized_return)]
-        (self.output_dir / "eval.csv").write_text("\n".join(rows) + "\n")
-        plot_learning_curve(h, self.output_dir / "learning_curve.png", title=self.title,
-                            reference_returns=self.reference_returns)
-
-    # ------------------------------------------------------------------ logging
-    def _log(self, logs: dict[str, float]) -> None:
-        if self.logger is None:
-            return
-        for name, value in logs.items():
-            if value is not None and np.isfinite(value):
-                self.logger.log_scalar(name, float(value), step=self.frames)
-
-    @staticmethod
-    def _postfix(logs: dict, fps: float) -> dict:
-        post = {"fps": f"{fps:.0f}"}
-        for key, name, fmt in (
-            ("eval/return_mean_action", "eval", ".1f"),
-            ("train/episode_return", "ret", ".1f"),
-            ("sac/alpha", "alpha", ".3f"),
-            ("time/updates_per_s", "upd/s", ".0f"),
-        ):
-            if key in logs:
-                post[name] = f"{logs[key]:{fmt}}"
-        return post
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
@@ -368,18 +246,3 @@ class SACTrainer:
         p.qvalue_optimizer.load_state_dict(state["qvalue_optimizer"])
         p.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
         ckpt.set_rng_state(state["rng"])
-
-    def save_checkpoint(self) -> Path:
-        return ckpt.save_atomic(self.state_dict(), self.output_dir / "checkpoint.pt")
-
-
-def _episode_stats(batch: TensorDictBase) -> dict[str, float]:
-    """Mean return and length of the training episodes that end in ``batch`` (``RewardSum``)."""
-    nxt = batch.get("next")
-    done = nxt.get("done")
-    if "episode_reward" not in nxt.keys() or not done.any():
-        return {}
-    logs = {"train/episode_return": nxt.get("episode_reward")[done].mean().item()}
-    if "step_count" in nxt.keys():
-        logs["train/episode_length"] = nxt.get("step_count")[done].float().mean().item()
-    return logs
