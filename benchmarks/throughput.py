@@ -147,6 +147,9 @@ def main(argv=None) -> str:
     extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo"], runs["ail"])]
     ratios = [a_ / r_ for a_, r_ in zip(runs["ail"], runs["raw"])]
     ppo_t, ail_t = ({k: _median([t[k] for t in timings[m]]) for k in timings[m][0]} for m in ("ppo", "ail"))
+    ppo_total = ppo_t["time/ppo"] + ppo_t["time/collect"]
+    added = sum(ail_t.get(k, 0.0) for k in ("time/idm", "time/reward", "time/discriminator"))
+    attributed = (added + ail_t["time/ppo"] - ppo_t["time/ppo"]) / ppo_total
     lines = [
         "Throughput on Hopper-v5 (frames = env interactions, all envs together)",
         f"command : python benchmarks/throughput.py {' '.join(argv or sys.argv[1:])}".rstrip(),
@@ -176,12 +179,19 @@ def main(argv=None) -> str:
         "",
         f"MAAD extras on top of plain ppo: {_median(extras):+.1%} time per frame (median of the rounds: "
         + ", ".join(f"{e:+.1%}" for e in extras) + ")",
+        # The same split from the loop's own phase timings: collection does identical work in both,
+        # so what maad-ail adds is its IDM, reward and discriminator phases plus the KL inside PPO's.
+        f"MAAD extras from the phase timings (less sensitive to the machine's noise): {attributed:+.1%} "
+        f"(IDM {ail_t.get('time/idm', 0):.2f} s + reward {ail_t.get('time/reward', 0):.2f} s + discriminator "
+        f"{ail_t.get('time/discriminator', 0):.2f} s + KL inside PPO {ail_t['time/ppo'] - ppo_t['time/ppo']:.2f} s, "
+        f"over ppo's {ppo_total:.2f} s per iteration)",
         "maad-ail / raw per round: " + ", ".join(f"{x:.3f}" for x in ratios),
         "seconds per 2048-frame iteration: "
         + "; ".join(f"ppo {k[5:]} {v:.2f}" for k, v in ppo_t.items() if k != "time/fps")
         + " | " + "; ".join(f"maad-ail {k[5:]} {v:.2f}" for k, v in ail_t.items() if k != "time/fps"),
         f"targets (on the medians): maad-ail >= 0.2 x raw ({'met' if ail / raw >= 0.2 else 'NOT met'}); "
-        f"extras <= 30% ({'met' if _median(extras) <= 0.3 else 'NOT met'})",
+        f"extras <= 30% (end to end: {'met' if _median(extras) <= 0.3 else 'NOT met'}; "
+        f"by phase timings: {'met' if attributed <= 0.3 else 'NOT met'})",
     ]
     text = "\n".join(lines) + "\n"
     args.output.write_text(text)
