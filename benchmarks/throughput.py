@@ -122,12 +122,14 @@ def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--iterations", type=int, default=5, help="timed PPO iterations per run (after one warm-up)")
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all four settings; medians reported")
-    p.add_argument("--num-envs", type=int, default=None, help="override collector.num_envs")
+    p.add_argument("--num-envs", type=int, default=None, help="collector.num_envs of both (default: maad-ail's)")
     p.add_argument("--override", action="append", default=[], help="extra Hydra override for ppo and maad-ail")
     p.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "throughput.txt")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    extra = ([f"collector.num_envs={args.num_envs}"] if args.num_envs else []) + args.override
+    if args.num_envs is None:  # maad-ail's default, for both: the ppo recipe pins its experts' 8
+        args.num_envs = _cfg("maad-ail", Path("demos.npz"), Path("."), 1).collector.num_envs
+    extra = [f"collector.num_envs={args.num_envs}", *args.override]
     load_start = os.getloadavg()
     runs: dict[str, list[float]] = {"raw": [], "collect": [], "ppo": [], "ail": []}
     timings: dict[str, list[dict]] = {"ppo": [], "ail": []}

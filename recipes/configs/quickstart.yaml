@@ -10,6 +10,7 @@ experiment: quickstart_${method.name}_${env.id}_s${seed}
 collector:
   total_frames: 61_440
   frames_per_batch: 2048
+  num_envs: 8                 # as measured in the README
 eval:
   every_frames: 10_240
   episodes: 10
