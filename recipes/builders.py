@@ -285,7 +285,6 @@ def trainer_config(cfg) -> TrainerConfig:
     )
 
 
-
 # ---------------------------------------------------------------------- method=sac (experts only)
 def build_sac_actor(cfg, obs_dim: int, act_dim: int, action_spec, device):
     """The SAC run's tanh-Gaussian actor, from its config (also what make_demos rebuilds)."""
