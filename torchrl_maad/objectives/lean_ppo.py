@@ -31,7 +31,8 @@ class LeanClipPPOLoss(ClipPPOLoss):
       :func:`~torchrl_maad.modules.make_gaussian_actor`'s;
     - the critic is a ``TensorDictModule`` with one input and the value as its one output;
     - ``functional=False`` (the networks' own parameters are the loss's), no ``delay_actor``,
-      no ``clip_value``, no ``max_importance_ratio``, no per-head entropy coefficients;
+      no ``clip_value``, no ``max_importance_ratio``, no per-head entropy coefficients, no
+      ``normalize_advantage`` (standardise in the loop), no ``separate_losses``;
     - ``reduction`` is ``"mean"`` or ``"sum"`` and the input has no loss mask;
     - the input carries the advantage (the trainer computes GAE once per epoch).
 
@@ -78,6 +79,7 @@ class LeanClipPPOLoss(ClipPPOLoss):
             "per-head entropy coefficients": self._entropy_coeff_map is not None,
             f"reduction={self.reduction!r}": self.reduction not in ("mean", "sum"),
             "normalize_advantage=True": self.normalize_advantage,
+            "separate_losses=True": self.separate_losses,
         }
         for reason, failed in checks.items():
             if failed:
