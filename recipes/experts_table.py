@@ -27,16 +27,16 @@ def _fmt(value, digits=0):
 
 def table(folder: Path = REPO_ROOT / "demos") -> str:
     rows = [
-        "| env | obs / act dims | expert training budget (frames) | wall-clock (min) | expert return (16 demos) "
+        "| env | obs / act dims | trainer | expert training budget (frames) | wall-clock (min) | expert return (16 demos) "
         "| random return | target (PPO @1M) | paper's expert | file size |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for path in sorted(folder.glob("*.npz")):
         m = load_demos(path).metadata
         target, paper = REFERENCES.get(m.env_id, (None, None))
         wall = m.extra.get("expert_training_wall_clock_s")
         rows.append(
-            f"| {m.env_id} | {m.observation_shape[0]} / {m.action_shape[0]} | "
+            f"| {m.env_id} | {m.observation_shape[0]} / {m.action_shape[0]} | {m.extra.get('expert_method', 'ppo')} | "
             f"{_fmt(m.extra.get('expert_training_frames'))} | {_fmt(wall / 60 if wall else None)} | "
             f"{m.expert_return_mean:,.1f} ± {m.expert_return_std:,.1f} | "
             f"{m.random_return_mean:,.1f} ± {m.random_return_std:,.1f} ({m.random_episodes} ep.) | "

@@ -39,14 +39,13 @@ def is_sac(state: dict) -> bool:
     return state.get("method") == "sac"
 
 
-def load_expert(run_dir: Path, which: str = "best", device="cpu"):
+def load_expert(run_dir: Path, state: dict, device="cpu"):
     """The run's config and its actor with the checkpoint's weights (a PPO or a SAC expert).
 
     A SAC actor is the tanh-Gaussian of ``cfg.sac`` (no normaliser); its deterministic action,
     used for mean-action demos, is the squashed mean ``tanh(loc)``.
     """
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    state = ckpt.load(checkpoint_file(run_dir, which), map_location=device)
     cfg.training = {"frames": state["frames"], "wall_clock_s": state.get("elapsed")}
     env = builders.make_env(cfg.env.id)
     obs_dim, act_dim = builders.env_dims(env)
@@ -75,10 +74,9 @@ def rollout_episodes(env, policy, episodes: int, max_steps: int, deterministic: 
     return out
 
 
-def export_policy(run_dir: Path, which: str, path: Path, demos: ExpertDemos) -> Path:
+def export_policy(run_dir: Path, state: dict, path: Path, demos: ExpertDemos) -> Path:
     """The expert's weights, its normaliser and the network settings: a small, self-contained file."""
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    state = ckpt.load(checkpoint_file(run_dir, which))
     m = demos.metadata
     if is_sac(state):
         s = cfg.sac
@@ -124,7 +122,10 @@ def main(argv=None) -> Path:
                    help="best.pt (highest evaluated return) if the run has one, or the last checkpoint")
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
-    cfg, actor = load_expert(args.run, args.checkpoint)
+    # Read the checkpoint once: a run that is still going may rewrite best.pt meanwhile, and the
+    # exported policy must be the one that made the demos.
+    state = ckpt.load(checkpoint_file(args.run, args.checkpoint))
+    cfg, actor = load_expert(args.run, state)
     env = builders.make_env(cfg.env.id, seed=args.seed)
     try:
         episodes = rollout_episodes(env, actor, args.episodes, args.max_steps, not args.sampled, "expert")
@@ -144,7 +145,7 @@ def main(argv=None) -> Path:
     )
     out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
     path = demos.save(out)
-    export_policy(args.run, args.checkpoint, path.with_name(f"{cfg.env.id}.expert.pt"), demos)
+    export_policy(args.run, state, path.with_name(f"{cfg.env.id}.expert.pt"), demos)
     m = demos.metadata
     print(f"{path}: {m.num_episodes} episodes, lengths {sorted(set(m.episode_lengths))}, expert return "
           f"{m.expert_return_mean:.1f} ± {m.expert_return_std:.1f}, random {m.random_return_mean:.1f} "

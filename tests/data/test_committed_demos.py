@@ -3,6 +3,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_maad.data import load_demos
 from torchrl_maad.envs import make_env
@@ -53,6 +54,12 @@ def test_committed_expert_policy_loads(path):
         actor = make_gaussian_actor(obs_dim, act_dim, num_cells=p["num_cells"], layer_norm=p["layer_norm"],
                                     init_std=p["init_std"], normalizer=norm)
     actor.load_state_dict(state["actor"])
-    with torch.no_grad():
-        out = actor.get_dist(demos.observations()[:8]).mean
-    assert out.shape == (8, act_dim) and torch.isfinite(out).all()
+    # The shipped policy is the one that made the demos: its deterministic action on the demo
+    # states, clipped like the env clipped it, is the stored action.
+    data = demos.with_actions()[:64]
+    env = make_env(demos.metadata.env_id)
+    low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
+    env.close()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(data.select("observation").clone())["action"]
+    torch.testing.assert_close(action.clamp(low, high), data["action"], rtol=1e-4, atol=1e-4)
