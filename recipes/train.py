@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -117,8 +118,23 @@ def run(cfg: DictConfig) -> dict:
     return final
 
 
+def stop_cleanly_on_signals() -> None:
+    """``kill`` (SIGTERM) and SIGINT act like Ctrl-C: the trainer writes its checkpoint, then exits.
+
+    A non-interactive shell starts background jobs (``nohup ... &``) with SIGINT ignored, and
+    SIGTERM would end the process without a word; both now leave a resumable run behind.
+    """
+
+    def interrupt(signum, _frame):
+        raise KeyboardInterrupt(f"stopped by signal {signal.Signals(signum).name}")
+
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
+
+
 @hydra.main(config_path="configs", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
+    stop_cleanly_on_signals()
     final = run(cfg)
     return final.get("final/normalized_return")
 

@@ -359,3 +359,32 @@ def test_advantage_is_recomputed_per_epoch_or_once(recompute, calls, tmp_path, h
     finally:
         for close in closers:
             close()
+
+
+@pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
+def test_a_signal_leaves_a_checkpoint(signum, tmp_path, hopper_demos):
+    """``kill`` or SIGINT (ignored by default in background jobs) writes the checkpoint on the way out."""
+    import signal
+    import time
+
+    from torchrl_maad.trainers import checkpoint as ckpt
+
+    run_dir = tmp_path / "run"
+    args = [sys.executable, str(RECIPES / "train.py"), "method=ppo", "env=hopper", f"output_dir={run_dir}",
+            *[o for o in TINY if not o.startswith(("collector.total_frames", "checkpoint.every_frames"))],
+            "collector.total_frames=1_000_000", "checkpoint.every_frames=100_000_000"]
+    # Started as a shell starts a background job: SIGINT ignored.
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline, evals = time.time() + 120, run_dir / "eval.csv"
+        while time.time() < deadline and not (evals.exists() and len(evals.read_text().splitlines()) >= 3):
+            time.sleep(0.2)  # the header, the evaluation at 0 frames and the one at 128
+        assert not (run_dir / "checkpoint.pt").exists()  # no periodic checkpoint in this budget
+        proc.send_signal(getattr(signal, signum))
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0
+    assert f"stopped by signal {signum}" in err.decode()
+    assert ckpt.load(run_dir / "checkpoint.pt")["frames"] >= 128
