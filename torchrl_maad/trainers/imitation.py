@@ -162,7 +162,8 @@ class ImitationTrainer(OnlineTrainer):
         self._regularizer_data = regularizer.expert_data if regularizer is not None else None
         self._regularizer_columns: tuple[torch.Tensor, ...] | None = None
         self._surrogate_carry: torch.Tensor | None = None
-        self._params_cache: tuple[list, list] | None = None
+        # Listed once: walking the module tree for .parameters() twice per minibatch is measurable.
+        self._clipped_params = (list(ppo.actor.parameters()), list(ppo.critic.parameters()))
 
     # ------------------------------------------------------------------ one iteration
     @property
@@ -268,18 +269,12 @@ class ImitationTrainer(OnlineTrainer):
         ppo.critic_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm is not None:
-            actor_params, critic_params = self._parameter_lists()
+            actor_params, critic_params = self._clipped_params
             logs["grad_norm_actor"] = nn.utils.clip_grad_norm_(actor_params, cfg.max_grad_norm, foreach=True)
             nn.utils.clip_grad_norm_(critic_params, cfg.max_grad_norm, foreach=True)
         ppo.actor_optimizer.step()
         ppo.critic_optimizer.step()
         return logs
-
-    def _parameter_lists(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        # Cached: walking the module tree for .parameters() twice per minibatch is measurable.
-        if self._params_cache is None:
-            self._params_cache = (list(self.ppo.actor.parameters()), list(self.ppo.critic.parameters()))
-        return self._params_cache
 
     # ------------------------------------------------------------------ discriminator
     def _discriminator_update(self, agent_batch: TensorDictBase) -> dict[str, float]:
