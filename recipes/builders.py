@@ -67,6 +67,17 @@ def activation(name: str) -> type[nn.Module]:
         raise ValueError(f"unknown activation {name!r}; choose from {sorted(ACTIVATIONS)}.") from None
 
 
+def env_kwargs(cfg: DictConfig) -> dict:
+    """The env file's extra constructor arguments (``env.kwargs``; absent in older run configs)."""
+    kwargs = cfg.env.get("kwargs")
+    return dict(OmegaConf.to_container(kwargs, resolve=True)) if kwargs else {}
+
+
+def make_recipe_env(cfg: DictConfig, **kwargs):
+    """``make_env(cfg.env.id, **cfg.env.kwargs, **kwargs)``: the env every part of a recipe uses."""
+    return make_env(cfg.env.id, **env_kwargs(cfg), **kwargs)
+
+
 def load_expert_demos(cfg: DictConfig, env) -> ExpertDemos:
     path = resolve_path(cfg.demos)
     if not path.exists():
@@ -74,7 +85,14 @@ def load_expert_demos(cfg: DictConfig, env) -> ExpertDemos:
             f"no demos at {path} for {cfg.env.id}: train an expert (method=ppo) and write demos with "
             "recipes/make_demos.py, or pass demos=<file>."
         )
-    return load_demos(path, env=env)
+    demos = load_demos(path)
+    if demos.metadata.env_kwargs != env_kwargs(cfg):
+        raise ValueError(
+            f"{path} was recorded with env kwargs {demos.metadata.env_kwargs}, but this run makes "
+            f"{cfg.env.id} with env.kwargs={env_kwargs(cfg)}: use the demos' kwargs or other demos."
+        )
+    demos.check_env(env)
+    return demos
 
 
 def env_dims(env) -> tuple[int, int]:
@@ -231,7 +249,7 @@ def build_trajectory_reward(cfg, method: Method, demos: ExpertDemos, normalizer)
 
 
 def build_collector(cfg, actor, device) -> tuple[Collector, object]:
-    env = make_env(cfg.env.id, num_envs=cfg.collector.num_envs, seed=cfg.seed)
+    env = make_recipe_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed)
     collector = Collector(
         env,
         actor,
@@ -333,7 +351,7 @@ def build_sac_collector(cfg, actor, device, *, resuming: bool = False) -> Collec
     """Random actions for the first ``sac.init_random_frames`` frames of a fresh run; a resumed
     run (its buffer is not checkpointed) refills with the current policy instead."""
     s = cfg.sac
-    env = make_env(cfg.env.id, num_envs=s.num_envs, seed=cfg.seed)
+    env = make_recipe_env(cfg, num_envs=s.num_envs, seed=cfg.seed)
     collector = Collector(
         env,
         actor,
@@ -370,14 +388,14 @@ def build_sac_trainer(cfg, out: Path, *, evaluate: bool = True):
     from torchrl_maad.trainers.sac import SACTrainer
 
     device = torch.device(cfg.device)
-    probe = make_env(cfg.env.id)
+    probe = make_recipe_env(cfg)
     obs_dim, act_dim = env_dims(probe)
     action_spec = probe.action_spec_unbatched
     probe.close()
     actor = build_sac_actor(cfg, obs_dim, act_dim, action_spec, device)
     parts = build_sac(cfg, actor, obs_dim, act_dim, device)
     collector = build_sac_collector(cfg, actor, device, resuming=bool(cfg.resume))
-    eval_env = make_env(cfg.env.id, num_envs=cfg.eval.num_envs, seed=cfg.seed + 10_000) if evaluate else None
+    eval_env = make_recipe_env(cfg, num_envs=cfg.eval.num_envs, seed=cfg.seed + 10_000) if evaluate else None
     trainer = SACTrainer(
         collector, parts, sac_config(cfg), eval_env=eval_env, logger=build_logger(cfg, out), output_dir=out,
         progress=cfg.progress, title=f"sac on {cfg.env.id} (seed {cfg.seed})",

@@ -47,7 +47,7 @@ def load_expert(run_dir: Path, state: dict, device="cpu"):
     """
     cfg = OmegaConf.load(run_dir / "config.yaml")
     cfg.training = {"frames": state["frames"], "wall_clock_s": state.get("elapsed")}
-    env = builders.make_env(cfg.env.id)
+    env = builders.make_recipe_env(cfg)
     obs_dim, act_dim = builders.env_dims(env)
     action_spec = env.action_spec_unbatched
     env.close()
@@ -83,6 +83,7 @@ def export_policy(run_dir: Path, state: dict, path: Path, demos: ExpertDemos) ->
         return ckpt.save_atomic(
             {
                 "env_id": cfg.env.id,
+                "env_kwargs": m.env_kwargs,
                 "method": "sac",
                 # Rebuild with torchrl_maad.modules.make_tanh_gaussian_actor(obs_dim, act_dim,
                 # action_spec=env.action_spec_unbatched, num_cells=..., scale_lb=...): ReLU MLP, TanhNormal.
@@ -98,6 +99,7 @@ def export_policy(run_dir: Path, state: dict, path: Path, demos: ExpertDemos) ->
     return ckpt.save_atomic(
         {
             "env_id": cfg.env.id,
+            "env_kwargs": m.env_kwargs,
             "policy": OmegaConf.to_container(cfg.policy, resolve=True),
             "actor": state["actor"],
             "normalizer": state["normalizer"],
@@ -126,7 +128,7 @@ def main(argv=None) -> Path:
     # exported policy must be the one that made the demos.
     state = ckpt.load(checkpoint_file(args.run, args.checkpoint))
     cfg, actor = load_expert(args.run, state)
-    env = builders.make_env(cfg.env.id, seed=args.seed)
+    env = builders.make_recipe_env(cfg, seed=args.seed)
     try:
         episodes = rollout_episodes(env, actor, args.episodes, args.max_steps, not args.sampled, "expert")
         randoms = rollout_episodes(env, RandomPolicy(env.action_spec), args.random_episodes, args.max_steps,
@@ -136,6 +138,7 @@ def main(argv=None) -> Path:
     random_returns = [float(e.get(("next", "reward")).sum()) for e in randoms]
     demos = ExpertDemos.from_episodes(
         episodes, env_id=cfg.env.id, suite=cfg.env.suite, random_returns=random_returns, seed=args.seed,
+        env_kwargs=builders.env_kwargs(cfg),
         extra={"policy": "mean action" if not args.sampled else "sampled actions", "dropped_episodes": 0,
                "drop_rule": "none: every rolled-out episode is kept", "source_run": str(args.run),
                "checkpoint": checkpoint_file(args.run, args.checkpoint).name,

@@ -21,9 +21,9 @@ def _bc(cfg, actor, data, generator):
     )
 
 
-def _collect(env_id, cfg, policy, frames, device):
+def _collect(cfg, policy, frames, device):
     """``frames`` agent interactions; ``policy=None`` acts uniformly at random."""
-    env = builders.make_env(env_id, num_envs=cfg.collector.num_envs, seed=cfg.seed)
+    env = builders.make_recipe_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed)
     policy = RandomPolicy(env.action_spec) if policy is None else policy
     collector = Collector(env, policy, frames_per_batch=min(frames, cfg.collector.frames_per_batch),
                           total_frames=frames, storing_device=device)
@@ -35,7 +35,7 @@ def _collect(env_id, cfg, policy, frames, device):
 
 def run_offline(cfg, method, out: Path, device) -> dict:
     generator = torch.Generator().manual_seed(cfg.seed)
-    probe = builders.make_env(cfg.env.id)
+    probe = builders.make_recipe_env(cfg)
     obs_dim, act_dim = builders.env_dims(probe)
     demos = builders.load_expert_demos(cfg, probe)
     normalizer, actor, _ = builders.build_networks(cfg, obs_dim, act_dim, device)
@@ -50,7 +50,7 @@ def run_offline(cfg, method, out: Path, device) -> dict:
         expert = demos.observations().to(device)
         policy = None
         for it in range(cfg.bco.iterations):
-            batch = _collect(cfg.env.id, cfg, policy, cfg.bco.frames, device)
+            batch = _collect(cfg, policy, cfg.bco.frames, device)
             frames += batch.batch_size.numel()
             normalizer.update(batch.get("observation"))
             idm_trainer.extend(batch)
@@ -60,7 +60,7 @@ def run_offline(cfg, method, out: Path, device) -> dict:
             logs[f"bco_iter{it}_bc_epochs"] = _bc(cfg, actor, relabelled, generator).epochs
             policy = actor
     probe.close()
-    eval_env = builders.make_env(cfg.env.id, seed=cfg.seed + 10_000)
+    eval_env = builders.make_recipe_env(cfg, seed=cfg.seed + 10_000)
     try:
         returns = evaluate_policy(eval_env, actor, episodes=cfg.eval.final_episodes, deterministic=True,
                                   max_steps=cfg.eval.max_steps)

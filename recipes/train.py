@@ -47,7 +47,7 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
     if method.learner == "sac":
         return builders.build_sac_trainer(cfg, out, evaluate=evaluate)
     device = torch.device(cfg.device)
-    probe = builders.make_env(cfg.env.id)
+    probe = builders.make_recipe_env(cfg)
     obs_dim, act_dim = builders.env_dims(probe)
     demos = builders.load_expert_demos(cfg, probe) if method.needs_demos else None
     action_spec = probe.action_spec
@@ -66,7 +66,7 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
     if demos is not None and demos.metadata.random_return_mean is not None:
         reference = (demos.metadata.expert_return_mean, demos.metadata.random_return_mean)
     collector, _ = builders.build_collector(cfg, actor, device)
-    eval_env = builders.make_env(cfg.env.id, num_envs=cfg.eval.num_envs, seed=cfg.seed + 10_000) if evaluate else None
+    eval_env = builders.make_recipe_env(cfg, num_envs=cfg.eval.num_envs, seed=cfg.seed + 10_000) if evaluate else None
     trainer = ImitationTrainer(
         method, collector, normalizer, ppo, builders.trainer_config(cfg),
         reward=reward, reward_key=reward_key, adversarial=adversarial, regularizer=regularizer,

@@ -11,6 +11,10 @@ device: cpu            # cpu | cuda: the learner (networks, losses, Sinkhorn) on
 resume: null           # path to a run directory or checkpoint.pt to continue
 output_dir: null       # null: Hydra's run directory (outputs/<experiment>/<date>)
 demos: ${env.demos}    # expert demo file (torchrl_maad.data format); unused by `ppo`
+
+env:                   # the env file (env/<name>.yaml) sets id, suite and demos
+  kwargs: {}           # more make_env arguments (gymnasium.make / DMControlEnv), e.g. env/humanoid.yaml's;
+                       # add one from the command line with +env.kwargs.<name>=<value>
 experiment: ${method.name}_${env.id}_s${seed}
 progress: true
 speedups: true         # torchrl_maad.speedups: skip a per-call file-system search in tensordict

@@ -19,12 +19,12 @@ def test_there_are_committed_demos():
 
 @pytest.mark.parametrize("path", DEMOS, ids=[p.stem for p in DEMOS])
 def test_committed_demo_file(path):
-    env = make_env(path.stem)
+    m = load_demos(path).metadata
+    env = make_env(path.stem, **m.env_kwargs)
     try:
         demos = load_demos(path, env=env)  # validates every field and the env's shapes
     finally:
         env.close()
-    m = demos.metadata
     assert m.env_id == path.stem and m.suite in ("gymnasium", "dm_control")
     assert m.num_episodes == 16 and max(m.episode_lengths) <= 1000
     assert m.random_episodes is not None and m.random_episodes >= 10
@@ -43,7 +43,7 @@ def test_committed_expert_policy_loads(path):
     obs_dim, act_dim = demos.metadata.observation_shape[0], demos.metadata.action_shape[0]
     p = state["policy"]
     if state.get("method") == "sac":
-        env = make_env(demos.metadata.env_id)
+        env = make_env(demos.metadata.env_id, **demos.metadata.env_kwargs)
         spec = env.action_spec_unbatched
         env.close()
         actor = make_tanh_gaussian_actor(obs_dim, act_dim, action_spec=spec, num_cells=p["num_cells"],
@@ -54,10 +54,11 @@ def test_committed_expert_policy_loads(path):
         actor = make_gaussian_actor(obs_dim, act_dim, num_cells=p["num_cells"], layer_norm=p["layer_norm"],
                                     init_std=p["init_std"], normalizer=norm)
     actor.load_state_dict(state["actor"])
+    assert state.get("env_kwargs", {}) == demos.metadata.env_kwargs
     # The shipped policy is the one that made the demos: its deterministic action on the demo
     # states, clipped like the env clipped it, is the stored action.
     data = demos.with_actions()[:64]
-    env = make_env(demos.metadata.env_id)
+    env = make_env(demos.metadata.env_id, **demos.metadata.env_kwargs)
     low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
     env.close()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

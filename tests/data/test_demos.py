@@ -210,3 +210,21 @@ def test_files_are_float32_and_compressed(tmp_path):
         assert "next.observation" not in f.files
     # 1000 x 11 float32 states (+ actions) stored once: well under the 2 x 44 kB of a naive layout.
     assert path.stat().st_size < 70_000
+
+
+
+def test_env_kwargs_roundtrip_and_older_files_read_as_empty(tmp_path, demos):
+    demos, episodes = demos
+    kw = {"include_cfrc_ext_in_observation": False}
+    with_kwargs = ExpertDemos.from_episodes(episodes, env_id="toy-v0", suite="gymnasium", env_kwargs=kw)
+    assert load_demos(with_kwargs.save(tmp_path / "kw.npz")).metadata.env_kwargs == kw
+    assert demos.metadata.env_kwargs == {}
+
+    def drop_env_kwargs(arrays):  # a file written before the entry existed
+        record = json.loads(str(arrays["__metadata__"]))
+        del record["env_kwargs"]
+        arrays["__metadata__"] = np.array(json.dumps(record))
+
+    path = demos.save(tmp_path / "old.npz")
+    rewrite(path, drop_env_kwargs)
+    assert load_demos(path).metadata.env_kwargs == {}

@@ -388,3 +388,25 @@ def test_a_signal_leaves_a_checkpoint(signum, tmp_path, hopper_demos):
     assert proc.returncode != 0
     assert f"stopped by signal {signum}" in err.decode()
     assert ckpt.load(run_dir / "checkpoint.pt")["frames"] >= 128
+
+
+def test_env_kwargs_reach_every_env_and_must_match_the_demos(tmp_path, hopper_demos):
+    import builders
+
+    humanoid = compose_cfg(["env=humanoid", "method=ppo"])
+    env = builders.make_recipe_env(humanoid)
+    try:
+        assert env.observation_spec["observation"].shape[-1] == 45  # qpos (22) + qvel (23): the state
+    finally:
+        env.close()
+    assert compose_cfg(["env=hopper"]).env.kwargs == {}
+    # Demos recorded without kwargs do not fit a run whose env was made with some, and the error says so.
+    cfg = compose_cfg(["env=hopper", f"demos={hopper_demos}", "+env.kwargs.terminate_when_unhealthy=false"])
+    probe = builders.make_recipe_env(cfg)
+    try:
+        with pytest.raises(ValueError, match="env kwargs .*terminate_when_unhealthy"):
+            builders.load_expert_demos(cfg, probe)
+    finally:
+        probe.close()
+    cfg_plain = compose_cfg(["env=hopper", f"demos={hopper_demos}"])
+    assert builders.load_expert_demos(cfg_plain, probe).metadata.env_kwargs == {}

@@ -75,6 +75,9 @@ class DemoMetadata:
         library_version (str): the ``torchrl_maad`` version that wrote the file.
         created (str): ISO date-time of writing.
         extra (dict): free-form provenance, e.g. the rule used to drop failed episodes.
+        env_kwargs (dict): the constructor arguments the env was made with besides its id
+            (``make_env(env_id, **env_kwargs)``), e.g. gymnasium observation options. Files
+            written before this entry existed read as ``{}``.
     """
 
     env_id: str
@@ -91,6 +94,7 @@ class DemoMetadata:
     library_version: str = ""
     created: str = ""
     extra: dict = field(default_factory=dict)
+    env_kwargs: dict = field(default_factory=dict)
 
     @property
     def num_episodes(self) -> int:
@@ -154,6 +158,7 @@ class ExpertDemos:
         random_returns: Sequence[float] | None = None,
         seed: int | None = None,
         extra: dict | None = None,
+        env_kwargs: dict | None = None,
     ) -> ExpertDemos:
         """Stack whole episodes (TED layout, each ``[T_e]``) into demos, computing the metadata.
 
@@ -213,6 +218,7 @@ class ExpertDemos:
             library_version=__version__,
             created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             extra=dict(extra or {}),
+            env_kwargs=dict(env_kwargs or {}),
         )
         return cls(data, metadata)
 
