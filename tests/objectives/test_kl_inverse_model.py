@@ -278,6 +278,22 @@ class TestAnnotatedTeacher:
             torch.testing.assert_close(p.grad, g)
         assert all(p.grad is None for p in idm.parameters())
 
+    def test_policy_params_from_a_shared_actor_pass(self):
+        actor, td = make_actor(), expert_batch()
+        loss = KLToInverseModelLoss(actor, make_idm())
+        assert loss.tensor_policy is actor.module[0]
+        obs, loc_t, scale_t = loss.tensor_inputs(loss.annotate_teacher(td))
+        own = loss.forward_tensors(obs, loc_t, scale_t)
+        grads = torch.autograd.grad(own["loss_kl_idm"], list(actor.parameters()))
+        extra = torch.randn(5, obs.shape[-1])  # e.g. the PPO minibatch, first in the joint batch
+        module = actor.module[0]
+        loc, scale = module.module(torch.cat([extra, obs]))
+        shared = loss.forward_tensors(obs, loc_t, scale_t, policy_params=(loc[5:], scale[5:]))
+        for key in own:
+            torch.testing.assert_close(shared[key], own[key], msg=key)
+        for g, r in zip(torch.autograd.grad(shared["loss_kl_idm"], list(actor.parameters())), grads):
+            torch.testing.assert_close(g, r)
+
     def test_tensor_path_is_taken_only_where_it_applies(self):
         actor, td = make_actor(), expert_batch()
         one = KLToInverseModelLoss(actor, make_idm())

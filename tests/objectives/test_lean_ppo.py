@@ -75,6 +75,23 @@ class TestMatchesClipPPOLoss:
         for key, value in loss(data).items():
             torch.testing.assert_close(out[key], value)
 
+    def test_one_actor_pass_shared_with_another_loss(self, nets):
+        # policy_params computed by the caller on a larger batch (agent rows first) give the same
+        # loss and gradients as the loss's own actor pass.
+        actor, critic = nets
+        loss = LeanClipPPOLoss(actor, critic, functional=False, loss_critic_type="l2")
+        assert loss.tensor_policy is actor.module[0]
+        data = _data(actor)
+        args = (data["observation"], data["action"], data["action_log_prob"], data["advantage"], data["value_target"])
+        params = list(actor.parameters()) + list(critic.parameters())
+        own = loss.forward_tensors(*args)
+        loc, scale = loss.policy_params(torch.cat([data["observation"], torch.randn(7, OBS)]))
+        shared = loss.forward_tensors(*args, policy_params=(loc[:BATCH], scale[:BATCH]))
+        for key in own:
+            torch.testing.assert_close(shared[key], own[key], msg=key)
+        for g, r in zip(_grads(shared, params), _grads(own, params)):
+            torch.testing.assert_close(g, r)
+
     def test_actor_only(self, nets):
         actor, _ = nets
         lean = LeanClipPPOLoss(actor, functional=False)

@@ -299,8 +299,9 @@ def test_non_functional_clip_ppo_loss_matches_the_functional_one():
         torch.testing.assert_close(a, b)
 
 
-def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path, hopper_demos):
-    """The trainer's tensor-level minibatches (LeanClipPPOLoss + KL tensor path) change nothing."""
+def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path, hopper_demos, monkeypatch):
+    """The trainer's tensor-level minibatches (LeanClipPPOLoss + KL tensor path, one joint actor
+    pass) change nothing."""
     import copy
 
     import train
@@ -329,7 +330,13 @@ def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path,
             trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data) if tensor_path else None
             assert (trainer._regularizer_columns is not None) == tensor_path
             torch.manual_seed(3)
-            logs = trainer._ppo_update(batch.clone())
+            rows = []
+            with monkeypatch.context() as m:
+                policy_params = trainer.ppo.loss.policy_params
+                m.setattr(trainer.ppo.loss, "policy_params", lambda obs: rows.append(len(obs)) or policy_params(obs))
+                logs = trainer._ppo_update(batch.clone())
+            # The tensor path runs agent and expert states through the actor in one pass.
+            assert (min(rows, default=0) > cfg.ppo.minibatch_size) == tensor_path
             params = [p.detach().clone() for p in [*trainer.ppo.actor.parameters(), *trainer.ppo.critic.parameters()]]
             results.append((logs, params))
         (fast_logs, fast), (slow_logs, slow) = results

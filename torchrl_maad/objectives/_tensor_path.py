@@ -1,6 +1,7 @@
 """Evaluate a two-stage probabilistic actor on tensors, without intermediate TensorDicts."""
 from __future__ import annotations
 
+import torch
 from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import distributions as D
@@ -44,3 +45,12 @@ def diagonal_normal_keys(module: ProbabilisticTensorDictModule) -> tuple[NestedK
     if set(keys) != {"loc", "scale"}:
         return None
     return keys["loc"], keys["scale"]
+
+
+def diagonal_normal_params(
+    params: TensorDictModule, keys: tuple[NestedKey, NestedKey], observation: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(loc, scale)`` written by a two-stage actor's parameter module, on a plain tensor."""
+    out = params.module(observation)
+    values = dict(zip(params.out_keys, out if isinstance(out, tuple) else (out,)))
+    return values[keys[0]], values[keys[1]]

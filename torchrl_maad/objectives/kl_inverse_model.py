@@ -14,7 +14,12 @@ from torchrl.objectives import LossModule
 
 from torchrl_maad.modules.inverse_dynamics import InverseDynamicsModel
 from torchrl_maad.objectives._gaussian import diagonal_normal_kl
-from torchrl_maad.objectives._tensor_path import build_distribution, diagonal_normal_keys, two_stage_actor
+from torchrl_maad.objectives._tensor_path import (
+    build_distribution,
+    diagonal_normal_keys,
+    diagonal_normal_params,
+    two_stage_actor,
+)
 
 _ESTIMATORS = ("auto", "analytic", "mc")
 _DIRECTIONS = ("forward", "reverse")
@@ -283,15 +288,28 @@ class KLToInverseModelLoss(LossModule):
             return None
         return (tensordict.get(self.tensor_keys.observation), *(tensordict.get(key) for key in teacher))
 
+    @property
+    def tensor_policy(self):
+        """The policy's parameter module the tensor path runs (``None`` without a shared two-stage actor)."""
+        return None if self._fast_policy is None else self._fast_policy[0]
+
     def forward_tensors(
-        self, observation: torch.Tensor, teacher_loc: torch.Tensor, teacher_scale: torch.Tensor
+        self,
+        observation: torch.Tensor,
+        teacher_loc: torch.Tensor,
+        teacher_scale: torch.Tensor,
+        *,
+        policy_params: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """:meth:`forward` on tensors (see :meth:`tensor_inputs`); returns its entries as a dict."""
-        params, dist = self._fast_policy
-        out = params.module(observation)
-        values = dict(zip(params.out_keys, out if isinstance(out, tuple) else (out,)))
-        loc_key, scale_key = diagonal_normal_keys(dist)
-        loc, scale = values[loc_key], values[scale_key]
+        """:meth:`forward` on tensors (see :meth:`tensor_inputs`); returns its entries as a dict.
+
+        ``policy_params``, if given, is the policy's ``(loc, scale)`` on ``observation`` already
+        computed by the caller (e.g. in one actor pass shared with the PPO minibatch).
+        """
+        if policy_params is None:
+            params, dist = self._fast_policy
+            policy_params = diagonal_normal_params(params, diagonal_normal_keys(dist), observation)
+        loc, scale = policy_params
         pair = (teacher_loc, teacher_scale, loc, scale)
         kl = diagonal_normal_kl(*pair) if self.direction == "forward" else diagonal_normal_kl(*pair[2:], *pair[:2])
         weight = torch.ones((), device=self.coef.device) if self.weight == "none" else (2 * scale.pow(2)).mean().detach()

@@ -15,7 +15,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import distance_loss
 
 from torchrl_maad.objectives._gaussian import diagonal_normal_entropy, diagonal_normal_log_prob
-from torchrl_maad.objectives._tensor_path import diagonal_normal_keys, two_stage_actor
+from torchrl_maad.objectives._tensor_path import diagonal_normal_keys, diagonal_normal_params, two_stage_actor
 
 __all__ = ["LeanClipPPOLoss"]
 
@@ -97,6 +97,17 @@ class LeanClipPPOLoss(ClipPPOLoss):
     def _reduce(self, value: torch.Tensor) -> torch.Tensor:
         return value.mean() if self.reduction == "mean" else value.sum()
 
+    @property
+    def tensor_policy(self) -> TensorDictModule | None:
+        """The actor's parameter module the tensor path runs (``None`` when it does not apply)."""
+        return self._actor_params
+
+    def policy_params(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's ``(loc, scale)`` on ``observation`` (a plain tensor), with gradients."""
+        if self.lean_unsupported is not None:
+            raise RuntimeError(f"LeanClipPPOLoss cannot take the tensor path: {self.lean_unsupported}.")
+        return diagonal_normal_params(self._actor_params, self._param_keys, observation)
+
     def forward_tensors(
         self,
         observation: torch.Tensor,
@@ -104,17 +115,17 @@ class LeanClipPPOLoss(ClipPPOLoss):
         sample_log_prob: torch.Tensor,
         advantage: torch.Tensor,
         value_target: torch.Tensor | None = None,
+        *,
+        policy_params: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
         """The loss on tensors: shapes ``[B, obs]``, ``[B, act]``, ``[B]``, ``[B, 1]``, ``[B, 1]``.
 
-        Returns the entries of :meth:`forward`'s output as a dict. Raises ``RuntimeError`` if the
-        fast path is not supported (see :attr:`lean_unsupported`).
+        ``policy_params``, if given, is the actor's ``(loc, scale)`` on ``observation`` already
+        computed by the caller (:meth:`policy_params` on a larger batch that also feeds another
+        loss: one actor pass instead of two). Returns the entries of :meth:`forward`'s output as a
+        dict. Raises ``RuntimeError`` if the fast path is not supported (see :attr:`lean_unsupported`).
         """
-        if self.lean_unsupported is not None:
-            raise RuntimeError(f"LeanClipPPOLoss cannot take the tensor path: {self.lean_unsupported}.")
-        out = self._actor_params.module(observation)
-        values = dict(zip(self._actor_params.out_keys, out if isinstance(out, tuple) else (out,)))
-        loc, scale = (values[key] for key in self._param_keys)
+        loc, scale = self.policy_params(observation) if policy_params is None else policy_params
         log_weight = (diagonal_normal_log_prob(action, loc, scale) - sample_log_prob).unsqueeze(-1)
         low, high = self._clip_bounds
         clipped = log_weight.clamp(low, high)

@@ -102,6 +102,25 @@ def _tensor_inputs(loss: nn.Module, data: TensorDictBase) -> tuple[torch.Tensor,
     return None if tensor_inputs is None else tensor_inputs(data)
 
 
+def clip_grad_norms(groups, max_norm: float) -> list[torch.Tensor]:
+    """``nn.utils.clip_grad_norm_`` on each parameter group, from one ``_foreach_norm`` over all.
+
+    The same scaling (each group's total 2-norm brought down to ``max_norm``), fewer kernel
+    launches than one ``clip_grad_norm_`` per group. Returns each group's norm before clipping.
+    """
+    grads = [[p.grad for p in group if p.grad is not None] for group in groups]
+    flat = [g for group in grads for g in group]
+    norms = torch._foreach_norm(flat) if flat else []
+    totals, start = [], 0
+    for group in grads:
+        total = torch.linalg.vector_norm(torch.stack(norms[start:start + len(group)])) if group else torch.zeros(())
+        start += len(group)
+        if group:
+            torch._foreach_mul_(group, (max_norm / (total + 1e-6)).clamp(max=1.0))
+        totals.append(total)
+    return totals
+
+
 class ImitationTrainer(OnlineTrainer):
     """Collect; update the normaliser; train the IDM; surrogate rewards; GAE; PPO (+ regulariser); D.
 
@@ -227,11 +246,8 @@ class ImitationTrainer(OnlineTrainer):
                 flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
             columns = _tensor_inputs(ppo.loss, flat)
             for index in torch.randperm(flat.batch_size.numel()).split(cfg.minibatch_size):
-                if columns is not None:
-                    out = ppo.loss.forward_tensors(*(c[index] for c in columns))
-                else:
-                    out = ppo.loss(flat[index])
-                for k, v in self._minibatch_step(out).items():
+                out, reg = self._minibatch_losses(flat, columns, index)
+                for k, v in self._minibatch_step(out, reg).items():
                     sums[k] = sums[k] + v if k in sums else v
                 count += 1
         # One synchronisation for all the logged scalars, not one per minibatch.
@@ -242,24 +258,62 @@ class ImitationTrainer(OnlineTrainer):
         keys = {*self.ppo.loss.in_keys, "advantage", "value_target", "state_value"}
         return [k for k in keys if k in batch.keys(include_nested=True)]
 
-    def _regularizer_term(self) -> dict[str, torch.Tensor]:
-        """The regulariser's loss entries on a random expert minibatch (the whole set if ``None``)."""
+    def _regularizer_index(self) -> torch.Tensor | None:
+        """A random expert minibatch for the regulariser (``None``: the whole set)."""
         cfg = self.config
         size = cfg.kl_batch_size if self.method.regularizer == "kl_idm" else cfg.bc_batch_size
-        data, columns = self._regularizer_data, self._regularizer_columns
+        data = self._regularizer_data
         n = data.batch_size.numel()
-        index = None if size is None or size >= n else torch.randint(n, (size,), device=data.device)
-        if columns is not None:
+        return None if size is None or size >= n else torch.randint(n, (size,), device=data.device)
+
+    def _regularizer_term(self) -> dict[str, torch.Tensor] | None:
+        """The regulariser's loss entries on a random expert minibatch (``None`` without one)."""
+        if self.regularizer is None:
+            return None
+        index = self._regularizer_index()
+        if self._regularizer_columns is not None:
+            columns = self._regularizer_columns
             return self.regularizer.loss.forward_tensors(*(c if index is None else c[index] for c in columns))
+        data = self._regularizer_data
         return self.regularizer.loss(data if index is None else data[index])
 
-    def _minibatch_step(self, out) -> dict[str, torch.Tensor]:
-        """One gradient step on PPO's loss entries ``out`` plus the regulariser; detached logs."""
+    def _shares_actor_pass(self, columns) -> bool:
+        """Whether PPO and the regulariser both take their tensor paths through the same actor."""
+        policy = getattr(self.ppo.loss, "tensor_policy", None)
+        return (
+            columns is not None
+            and self._regularizer_columns is not None
+            and policy is not None
+            and getattr(self.regularizer.loss, "tensor_policy", None) is policy
+        )
+
+    def _minibatch_losses(self, flat, columns, index) -> tuple[dict, dict | None]:
+        """PPO's and the regulariser's loss entries on one minibatch.
+
+        When both run the same actor on tensors (PPO + KL-to-IDM), the agent and expert states go
+        through it in one pass: the same values and gradients (tested) for one forward/backward
+        chain instead of two, which is most of the KL's cost on a CPU.
+        """
+        ppo_loss = self.ppo.loss
+        if columns is None:
+            return ppo_loss(flat[index]), self._regularizer_term()
+        inputs = [c[index] for c in columns]
+        if not self._shares_actor_pass(columns):
+            return ppo_loss.forward_tensors(*inputs), self._regularizer_term()
+        expert_index = self._regularizer_index()
+        expert = [c if expert_index is None else c[expert_index] for c in self._regularizer_columns]
+        n = len(index)
+        loc, scale = ppo_loss.policy_params(torch.cat([inputs[0], expert[0]]))
+        out = ppo_loss.forward_tensors(*inputs, policy_params=(loc[:n], scale[:n]))
+        reg = self.regularizer.loss.forward_tensors(*expert, policy_params=(loc[n:], scale[n:]))
+        return out, reg
+
+    def _minibatch_step(self, out, reg=None) -> dict[str, torch.Tensor]:
+        """One gradient step on PPO's loss entries ``out`` plus the regulariser's ``reg``; detached logs."""
         ppo, cfg = self.ppo, self.config
         loss = sum(v for k, v in out.items() if k.startswith("loss_"))
         logs = {k: v.detach() for k, v in out.items() if v.numel() == 1}
-        if self.regularizer is not None:
-            reg = self._regularizer_term()
+        if reg is not None:
             term = reg[self.regularizer.loss_key]
             if self.method.regularizer == "bc":
                 term = cfg.bc_coef * term
@@ -269,9 +323,7 @@ class ImitationTrainer(OnlineTrainer):
         ppo.critic_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm is not None:
-            actor_params, critic_params = self._clipped_params
-            logs["grad_norm_actor"] = nn.utils.clip_grad_norm_(actor_params, cfg.max_grad_norm, foreach=True)
-            nn.utils.clip_grad_norm_(critic_params, cfg.max_grad_norm, foreach=True)
+            logs["grad_norm_actor"] = clip_grad_norms(self._clipped_params, cfg.max_grad_norm)[0]
         ppo.actor_optimizer.step()
         ppo.critic_optimizer.step()
         return logs
