@@ -24,6 +24,7 @@ from torchrl_maad.objectives import (
     KLToInverseModelLoss,
     LeanClipPPOLoss,
 )
+from torchrl_maad.trainers import checkpoint as ckpt
 from torchrl_maad.trainers import (
     AdversarialParts,
     InverseDynamicsTrainer,
@@ -110,6 +111,30 @@ def build_networks(cfg: DictConfig, obs_dim: int, act_dim: int, device):
     actor = make_gaussian_actor(obs_dim, act_dim, init_std=cfg.policy.init_std, **common).to(device)
     critic = make_value_network(obs_dim, **common).to(device)
     return normalizer, actor, critic
+
+
+def init_policy(cfg: DictConfig, actor, normalizer) -> Path:
+    """Start ``actor`` and ``normalizer`` from an exported PPO expert (``cfg.init_policy``, a
+    ``demos/<env>.expert.pt`` file): fine-tuning, e.g. quadruped-run from the quadruped-walk expert.
+    The critic, optimisers and counters start fresh."""
+    path = resolve_path(cfg.init_policy)
+    if not path.exists():
+        raise FileNotFoundError(f"init_policy={cfg.init_policy}: no such file.")
+    state = ckpt.load(path)
+    if state.get("method") == "sac" or "policy" not in state:
+        raise ValueError(f"init_policy={cfg.init_policy} is not an exported PPO expert policy (demos/<env>.expert.pt).")
+    theirs = {k: state["policy"].get(k) for k in ("num_cells", "activation", "layer_norm")}
+    ours = {"num_cells": list(cfg.policy.num_cells), "activation": cfg.policy.activation,
+            "layer_norm": cfg.policy.layer_norm}
+    if {k: list(v) if k == "num_cells" else v for k, v in theirs.items()} != ours:
+        raise ValueError(f"init_policy={cfg.init_policy} has policy {theirs}, this run builds {ours}: "
+                         "set policy.* to match.")
+    try:
+        actor.load_state_dict(state["actor"])
+        normalizer.load_state_dict(state["normalizer"])
+    except RuntimeError as err:  # e.g. observation or action sizes of another env
+        raise ValueError(f"init_policy={cfg.init_policy} does not fit {cfg.env.id}'s policy: {err}") from None
+    return path
 
 
 def adam(params, lr: float) -> torch.optim.Adam:

@@ -45,6 +45,8 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
     """Everything an online recipe needs, wired; returns the trainer and what to close afterwards."""
     method = get_method(cfg.method.name)
     if method.learner == "sac":
+        if cfg.init_policy:
+            raise ValueError("init_policy starts a PPO learner's Gaussian policy; method=sac does not take it.")
         return builders.build_sac_trainer(cfg, out, evaluate=evaluate)
     device = torch.device(cfg.device)
     probe = builders.make_recipe_env(cfg)
@@ -53,6 +55,8 @@ def build_trainer(cfg: DictConfig, out: Path, *, evaluate: bool = True) -> tuple
     action_spec = probe.action_spec
     probe.close()
     normalizer, actor, critic = builders.build_networks(cfg, obs_dim, act_dim, device)
+    if cfg.init_policy and not cfg.resume:
+        print(f"policy and normaliser start from {builders.init_policy(cfg, actor, normalizer)}")
     adversarial = (
         builders.build_adversarial(cfg, method, obs_dim, act_dim, normalizer, demos, device)
         if method.reward == "adversarial"

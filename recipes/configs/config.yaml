@@ -9,6 +9,7 @@ defaults:
 seed: 0
 device: cpu            # cpu | cuda: the learner (networks, losses, Sinkhorn) on the GPU, MuJoCo on the CPU
 resume: null           # path to a run directory or checkpoint.pt to continue
+init_policy: null      # an exported PPO expert (demos/<env>.expert.pt) to start policy + normaliser from
 output_dir: null       # null: Hydra's run directory (outputs/<experiment>/<date>)
 demos: ${env.demos}    # expert demo file (torchrl_maad.data format); unused by `ppo`
 

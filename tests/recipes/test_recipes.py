@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "recipes"
@@ -417,3 +418,41 @@ def test_env_kwargs_reach_every_env_and_must_match_the_demos(tmp_path, hopper_de
         probe.close()
     cfg_plain = compose_cfg(["env=hopper", f"demos={hopper_demos}"])
     assert builders.load_expert_demos(cfg_plain, probe).metadata.env_kwargs == {}
+
+
+def test_init_policy_starts_from_an_exported_expert(tmp_path, hopper_demos):
+    import builders
+    import train
+
+    from torchrl_maad.trainers import checkpoint as ckpt
+
+    cfg = compose_cfg(["method=ppo", "env=hopper", f"output_dir={tmp_path}", *TINY])
+    probe = builders.make_recipe_env(cfg)
+    obs_dim, act_dim = builders.env_dims(probe)
+    probe.close()
+    torch.manual_seed(123)
+    normalizer, actor, _ = builders.build_networks(cfg, obs_dim, act_dim, "cpu")
+    normalizer.update(torch.randn(50, obs_dim) * 4 + 2)
+    exported = ckpt.save_atomic({"env_id": "Hopper-v5", "policy": OmegaConf.to_container(cfg.policy),
+                                 "actor": actor.state_dict(), "normalizer": normalizer.state_dict()},
+                                tmp_path / "expert.pt")
+    cfg = compose_cfg(["method=ppo", "env=hopper", f"output_dir={tmp_path}", f"init_policy={exported}", *TINY])
+    trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
+    try:
+        for ours, theirs in zip(trainer.ppo.actor.state_dict().values(), actor.state_dict().values()):
+            torch.testing.assert_close(ours, theirs)
+        torch.testing.assert_close(trainer.normalizer.state_dict()["mean"], normalizer.state_dict()["mean"])
+    finally:
+        for close in closers:
+            close()
+    wider = compose_cfg(["method=ppo", "env=hopper", f"init_policy={exported}", "policy.num_cells=[32,32]"])
+    with pytest.raises(ValueError, match="set policy"):
+        builders.init_policy(wider, actor, normalizer)
+    other_env = compose_cfg(["method=ppo", "env=halfcheetah", f"init_policy={exported}", "policy.num_cells=[128,128]"])
+    probe = builders.make_recipe_env(other_env)
+    cheetah_norm, cheetah_actor, _ = builders.build_networks(other_env, *builders.env_dims(probe), "cpu")
+    probe.close()
+    with pytest.raises(ValueError, match="does not fit HalfCheetah-v5"):
+        builders.init_policy(other_env, cheetah_actor, cheetah_norm)
+    with pytest.raises(ValueError, match="method=sac"):
+        train.build_trainer(compose_cfg(["method=sac", "env=hopper", f"init_policy={exported}"]), tmp_path)
