@@ -110,13 +110,14 @@ def clip_grad_norms(groups, max_norm: float) -> list[torch.Tensor]:
     """
     grads = [[p.grad for p in group if p.grad is not None] for group in groups]
     flat = [g for group in grads for g in group]
-    norms = torch._foreach_norm(flat) if flat else []
-    totals, start = [], 0
+    norms = iter(torch._foreach_norm(flat) if flat else [])
+    totals = []
     for group in grads:
-        total = torch.linalg.vector_norm(torch.stack(norms[start:start + len(group)])) if group else torch.zeros(())
-        start += len(group)
-        if group:
-            torch._foreach_mul_(group, (max_norm / (total + 1e-6)).clamp(max=1.0))
+        if not group:
+            totals.append(torch.zeros(()))
+            continue
+        total = torch.linalg.vector_norm(torch.stack([next(norms) for _ in group]))
+        torch._foreach_mul_(group, (max_norm / (total + 1e-6)).clamp(max=1.0))  # clip_grad_norm_'s rule
         totals.append(total)
     return totals
 
