@@ -35,8 +35,11 @@ def table(folder: Path = REPO_ROOT / "demos") -> str:
         m = load_demos(path).metadata
         target, paper = REFERENCES.get(m.env_id, (None, None))
         wall = m.extra.get("expert_training_wall_clock_s")
+        trainer = m.extra.get("expert_method", "ppo")
+        if m.extra.get("init_policy"):
+            trainer += f", started from {Path(m.extra['init_policy']).name}"
         rows.append(
-            f"| {m.env_id} | {m.observation_shape[0]} / {m.action_shape[0]} | {m.extra.get('expert_method', 'ppo')} | "
+            f"| {m.env_id} | {m.observation_shape[0]} / {m.action_shape[0]} | {trainer} | "
             f"{_fmt(m.extra.get('expert_training_frames'))} | {_fmt(wall / 60 if wall else None)} | "
             f"{m.expert_return_mean:,.1f} ± {m.expert_return_std:,.1f} | "
             f"{m.random_return_mean:,.1f} ± {m.random_return_std:,.1f} ({m.random_episodes} ep.) | "

@@ -144,7 +144,8 @@ def main(argv=None) -> Path:
                "checkpoint": checkpoint_file(args.run, args.checkpoint).name,
                "expert_training_frames": cfg.training.frames,
                "expert_training_wall_clock_s": cfg.training.wall_clock_s,
-               **({"expert_method": "sac"} if cfg.method.name == "sac" else {})},
+               **({"expert_method": "sac"} if cfg.method.name == "sac" else {}),
+               **({"init_policy": cfg.init_policy} if cfg.get("init_policy") else {})},
     )
     out = args.out or builders.REPO_ROOT / "demos" / f"{cfg.env.id}.npz"
     path = demos.save(out)
