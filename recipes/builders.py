@@ -123,10 +123,11 @@ def init_policy(cfg: DictConfig, actor, normalizer) -> Path:
     state = ckpt.load(path)
     if state.get("method") == "sac" or "policy" not in state:
         raise ValueError(f"init_policy={cfg.init_policy} is not an exported PPO expert policy (demos/<env>.expert.pt).")
-    theirs = {k: state["policy"].get(k) for k in ("num_cells", "activation", "layer_norm")}
+    theirs = {"num_cells": list(state["policy"]["num_cells"]), "activation": state["policy"].get("activation"),
+              "layer_norm": state["policy"].get("layer_norm")}
     ours = {"num_cells": list(cfg.policy.num_cells), "activation": cfg.policy.activation,
             "layer_norm": cfg.policy.layer_norm}
-    if {k: list(v) if k == "num_cells" else v for k, v in theirs.items()} != ours:
+    if theirs != ours:
         raise ValueError(f"init_policy={cfg.init_policy} has policy {theirs}, this run builds {ours}: "
                          "set policy.* to match.")
     try:

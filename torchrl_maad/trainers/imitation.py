@@ -246,8 +246,9 @@ class ImitationTrainer(OnlineTrainer):
                 adv = flat.get("advantage")
                 flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
             columns = _tensor_inputs(ppo.loss, flat)
+            joint = self._shares_actor_pass(columns)
             for index in torch.randperm(flat.batch_size.numel()).split(cfg.minibatch_size):
-                out, reg = self._minibatch_losses(flat, columns, index)
+                out, reg = self._minibatch_losses(flat, columns, index, joint)
                 for k, v in self._minibatch_step(out, reg).items():
                     sums[k] = sums[k] + v if k in sums else v
                 count += 1
@@ -267,14 +268,18 @@ class ImitationTrainer(OnlineTrainer):
         n = data.batch_size.numel()
         return None if size is None or size >= n else torch.randint(n, (size,), device=data.device)
 
+    def _expert_columns(self) -> list[torch.Tensor]:
+        """The regulariser's tensor-path columns on a random expert minibatch."""
+        index = self._regularizer_index()
+        return [c if index is None else c[index] for c in self._regularizer_columns]
+
     def _regularizer_term(self) -> dict[str, torch.Tensor] | None:
         """The regulariser's loss entries on a random expert minibatch (``None`` without one)."""
         if self.regularizer is None:
             return None
-        index = self._regularizer_index()
         if self._regularizer_columns is not None:
-            columns = self._regularizer_columns
-            return self.regularizer.loss.forward_tensors(*(c if index is None else c[index] for c in columns))
+            return self.regularizer.loss.forward_tensors(*self._expert_columns())
+        index = self._regularizer_index()
         data = self._regularizer_data
         return self.regularizer.loss(data if index is None else data[index])
 
@@ -288,21 +293,20 @@ class ImitationTrainer(OnlineTrainer):
             and getattr(self.regularizer.loss, "tensor_policy", None) is policy
         )
 
-    def _minibatch_losses(self, flat, columns, index) -> tuple[dict, dict | None]:
+    def _minibatch_losses(self, flat, columns, index, joint: bool) -> tuple[dict, dict | None]:
         """PPO's and the regulariser's loss entries on one minibatch.
 
-        When both run the same actor on tensors (PPO + KL-to-IDM), the agent and expert states go
-        through it in one pass: the same values and gradients (tested) for one forward/backward
+        With ``joint`` (both run the same actor on tensors: PPO + KL-to-IDM), the agent and expert
+        states go through it in one pass: the same values and gradients (tested) for one forward/backward
         chain instead of two, which is most of the KL's cost on a CPU.
         """
         ppo_loss = self.ppo.loss
         if columns is None:
             return ppo_loss(flat[index]), self._regularizer_term()
         inputs = [c[index] for c in columns]
-        if not self._shares_actor_pass(columns):
+        if not joint:
             return ppo_loss.forward_tensors(*inputs), self._regularizer_term()
-        expert_index = self._regularizer_index()
-        expert = [c if expert_index is None else c[expert_index] for c in self._regularizer_columns]
+        expert = self._expert_columns()
         n = len(index)
         loc, scale = ppo_loss.policy_params(torch.cat([inputs[0], expert[0]]))
         out = ppo_loss.forward_tensors(*inputs, policy_params=(loc[:n], scale[:n]))
