@@ -4,7 +4,8 @@
 
 All four are measured in ONE run on the same machine, at the paper's PPO settings (2048 frames per
 batch, 10 epochs x 32 minibatches of 64), so their ratios are comparable even on a shared machine.
-PPO and MAAD-AIL go through the recipe wiring (recipes/train.py's ``build_trainer``), evaluation off.
+PPO and MAAD-AIL go through the recipe wiring (recipes/train.py's ``build_trainer``), evaluation off,
+at the recipes' defaults (``compile=true``), and again with ``compile=false`` for comparison.
 """
 from __future__ import annotations
 
@@ -114,6 +115,13 @@ def ensure_demos(path: Path | None, tmp: Path) -> Path:
     return demos.save(tmp / "random_hopper.npz")
 
 
+# The settings timed in every round: the recipes' defaults, then the same without torch.compile.
+EAGER_TOO = (
+    ("ppo", "ppo", ()), ("ail", "maad-ail", ()),
+    ("ppo_eager", "ppo", ("compile=false",)), ("ail_eager", "maad-ail", ("compile=false",)),
+)
+
+
 def _median(values) -> float:
     return float(np.median(values))
 
@@ -131,8 +139,8 @@ def main(argv=None) -> str:
         args.num_envs = _cfg("maad-ail", Path("demos.npz"), Path("."), 1).collector.num_envs
     extra = [f"collector.num_envs={args.num_envs}", *args.override]
     load_start = os.getloadavg()
-    runs: dict[str, list[float]] = {"raw": [], "collect": [], "ppo": [], "ail": []}
-    timings: dict[str, list[dict]] = {"ppo": [], "ail": []}
+    runs: dict[str, list[float]] = {k: [] for k in ("raw", "collect", "ppo", "ail", "ppo_eager", "ail_eager")}
+    timings: dict[str, list[dict]] = {k: [] for k in ("ppo", "ail", "ppo_eager", "ail_eager")}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         demos = ensure_demos(ROOT / "demos" / f"{ENV}.npz", tmp)
@@ -140,13 +148,14 @@ def main(argv=None) -> str:
         for r in range(args.rounds):
             runs["raw"].append(raw_gym_fps(ENV, 20_000))
             runs["collect"].append(collection_fps(_cfg("ppo", demos, tmp / f"c{r}", args.iterations, extra), args.iterations))
-            for key, method in (("ppo", "ppo"), ("ail", "maad-ail")):
-                fps, seconds = trainer_fps(_cfg(method, demos, tmp / f"{key}{r}", args.iterations, extra))
+            for key, method, more in EAGER_TOO:
+                fps, seconds = trainer_fps(_cfg(method, demos, tmp / f"{key}{r}", args.iterations, [*extra, *more]))
                 runs[key].append(fps)
                 timings[key].append(seconds)
     cfg = _cfg("maad-ail", demos, Path("."), args.iterations, extra)
     raw, collect, ppo, ail = (_median(runs[k]) for k in ("raw", "collect", "ppo", "ail"))
     extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo"], runs["ail"])]
+    eager_extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo_eager"], runs["ail_eager"])]
     ratios = [a_ / r_ for a_, r_ in zip(runs["ail"], runs["raw"])]
     ppo_t, ail_t = ({k: _median([t[k] for t in timings[m]]) for k in timings[m][0]} for m in ("ppo", "ail"))
     ppo_total = ppo_t["time/ppo"] + ppo_t["time/collect"]
@@ -158,7 +167,8 @@ def main(argv=None) -> str:
         f"date    : {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}",
         f"machine : nproc={os.cpu_count()}, {platform.processor() or platform.machine()}, "
         f"load avg {load_start[0]:.2f} at start, {os.getloadavg()[0]:.2f} at end (shared cores)",
-        f"versions: torch {torch.__version__}, torch threads 1, numpy {np.__version__}",
+        f"versions: torch {torch.__version__}, torch threads 1, numpy {np.__version__}; "
+        f"defaults: compile={cfg.compile}, the first (compiling) iteration untimed",
         f"settings: {cfg.collector.num_envs} envs (make_env default vectorisation), 2048 frames/batch, "
         f"{cfg.ppo.epochs} epochs x {2048 // cfg.ppo.minibatch_size} minibatches of {cfg.ppo.minibatch_size}; "
         f"MAAD-AIL: IDM until convergence (patience {cfg.idm.patience}), KL on {cfg.regularizer.batch_size} "
@@ -176,6 +186,8 @@ def main(argv=None) -> str:
                 ("TorchRL collection alone", "collect", collect),
                 ("ppo (end to end)", "ppo", ppo),
                 ("maad-ail (end to end)", "ail", ail),
+                ("ppo, compile=false", "ppo_eager", _median(runs["ppo_eager"])),
+                ("maad-ail, compile=false", "ail_eager", _median(runs["ail_eager"])),
             )
         ),
         "",
@@ -187,6 +199,9 @@ def main(argv=None) -> str:
         f"(IDM {ail_t.get('time/idm', 0):.2f} s + reward {ail_t.get('time/reward', 0):.2f} s + discriminator "
         f"{ail_t.get('time/discriminator', 0):.2f} s + KL inside PPO {ail_t['time/ppo'] - ppo_t['time/ppo']:.2f} s, "
         f"over ppo's {ppo_total:.2f} s per iteration)",
+        f"with compile=false: extras {_median(eager_extras):+.1%}; compile=true is "
+        f"{_median([c / e for e, c in zip(runs['ail_eager'], runs['ail'])]):.2f}x as fast for maad-ail, "
+        f"{_median([c / e for e, c in zip(runs['ppo_eager'], runs['ppo'])]):.2f}x for ppo (medians of the per-round ratios)",
         "maad-ail / raw per round: " + ", ".join(f"{x:.3f}" for x in ratios),
         "seconds per 2048-frame iteration: "
         + "; ".join(f"ppo {k[5:]} {v:.2f}" for k, v in ppo_t.items() if k != "time/fps")

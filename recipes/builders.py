@@ -316,6 +316,7 @@ def trainer_config(cfg) -> TrainerConfig:
         anneal_lr=cfg.ppo.anneal_lr,
         standardize_advantage=cfg.ppo.standardize_advantage,
         recompute_advantage=cfg.ppo.recompute_advantage,
+        compile=cfg.compile,
         kl_batch_size=cfg.regularizer.batch_size,
         bc_batch_size=cfg.regularizer.batch_size or 256,
         bc_coef=cfg.bc.coef,

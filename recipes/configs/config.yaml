@@ -19,6 +19,8 @@ env:                   # the env file (env/<name>.yaml) sets id, suite and demos
 experiment: ${method.name}_${env.id}_s${seed}
 progress: true
 speedups: true         # torchrl_maad.speedups: skip a per-call file-system search in tensordict
+compile: true          # torch.compile PPO's minibatch objective (+ KL-to-IDM): same math, ~25% faster
+                       # updates after ~10 s of compilation; needs a C++ compiler (falls back to eager)
 num_threads: 1         # torch intra-op threads (small MLPs: 1 is fastest, and runs can share cores)
 
 collector:

@@ -31,6 +31,7 @@ TINY = [
     "bco.iterations=1",
     "logger.backend=csv",
     "progress=false",
+    "compile=false",  # compilation takes ~10 s: tested on its own below
 ]
 
 
@@ -346,6 +347,91 @@ def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path,
             assert fast_logs[key] == pytest.approx(slow_logs[key], rel=1e-4, abs=1e-6), key
         for a, b in zip(fast, slow):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    finally:
+        for close in closers:
+            close()
+
+
+def _trainer_before_ppo(cfg, tmp_path):
+    """A maad-ail trainer after one iteration's IDM and reward phases, and the batch PPO will see."""
+    import train
+
+    trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
+    batch = next(iter(trainer.collector))
+    trainer.normalizer.update(batch.get("observation"))
+    reg = trainer.regularizer
+    reg.idm_trainer.extend(batch)
+    reg.idm_trainer.train()
+    from torchrl_maad.trainers.imitation import _tensor_inputs
+
+    trainer._regularizer_data = reg.prepare(reg.expert_data)
+    trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data)
+    with torch.no_grad():
+        batch = trainer.reward(batch)
+    return trainer, batch, closers
+
+
+def _ppo_update_from(trainer, batch, start, seed=3):
+    """``trainer._ppo_update`` from the saved network and optimiser ``start``; its logs and parameters."""
+    import copy
+
+    ppo = trainer.ppo
+    for part, state in zip((ppo.actor, ppo.critic, ppo.actor_optimizer, ppo.critic_optimizer), copy.deepcopy(start)):
+        part.load_state_dict(state)
+    torch.manual_seed(seed)
+    logs = trainer._ppo_update(batch.clone())
+    return logs, [p.detach().clone() for p in [*ppo.actor.parameters(), *ppo.critic.parameters()]]
+
+
+def _assert_same_update(a, b):
+    (logs_a, params_a), (logs_b, params_b) = a, b
+    assert set(logs_a) == set(logs_b)
+    for key in logs_b:
+        assert logs_a[key] == pytest.approx(logs_b[key], rel=1e-4, abs=1e-5), key
+    for x, y in zip(params_a, params_b):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_compiled_objective_gives_the_eager_update(tmp_path, hopper_demos, recwarn):
+    """``compile=true`` (the recipes' default) runs PPO + KL through torch.compile: same update."""
+    import copy
+
+    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY,
+                       "ppo.epochs=2", "compile=true"])
+    trainer, batch, closers = _trainer_before_ppo(cfg, tmp_path)
+    try:
+        ppo = trainer.ppo
+        start = copy.deepcopy([p.state_dict() for p in (ppo.actor, ppo.critic, ppo.actor_optimizer, ppo.critic_optimizer)])
+        compiled = _ppo_update_from(trainer, batch, start)
+        assert trainer._compiled_objective not in (None, False)  # compiled, no fallback
+        assert not [w for w in recwarn if "torch.compile failed" in str(w.message)]
+        trainer.config.compile = False
+        _assert_same_update(compiled, _ppo_update_from(trainer, batch, start))
+    finally:
+        for close in closers:
+            close()
+
+
+def test_a_failed_compilation_falls_back_to_eager_with_a_warning(tmp_path, hopper_demos, monkeypatch):
+    import copy
+
+    def broken_compile(fn, **kwargs):
+        def call(*args):
+            raise RuntimeError("no C++ compiler found")
+        return call
+
+    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY,
+                       "compile=true"])
+    trainer, batch, closers = _trainer_before_ppo(cfg, tmp_path)
+    try:
+        ppo = trainer.ppo
+        start = copy.deepcopy([p.state_dict() for p in (ppo.actor, ppo.critic, ppo.actor_optimizer, ppo.critic_optimizer)])
+        monkeypatch.setattr(torch, "compile", broken_compile)
+        with pytest.warns(UserWarning, match="no C\\+\\+ compiler found"):
+            fallback = _ppo_update_from(trainer, batch, start)
+        assert trainer._compiled_objective is False
+        trainer.config.compile = False
+        _assert_same_update(fallback, _ppo_update_from(trainer, batch, start))
     finally:
         for close in closers:
             close()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,6 +31,9 @@ class TrainerConfig:
     standardize_advantage: bool = True
     recompute_advantage: bool = True
     """GAE before every epoch (TorchRL's PPO recipes); ``False``: once per rollout (the released code)."""
+    compile: bool = False
+    """``torch.compile`` the tensor-path minibatch objective (PPO and KL-to-IDM losses, forward and
+    backward); falls back to eager, with a warning, if compilation fails (e.g. no C++ compiler)."""
     kl_batch_size: int | None = 256
     bc_batch_size: int = 256
     bc_coef: float = 1.0
@@ -182,6 +186,7 @@ class ImitationTrainer(OnlineTrainer):
         self._regularizer_data = regularizer.expert_data if regularizer is not None else None
         self._regularizer_columns: tuple[torch.Tensor, ...] | None = None
         self._surrogate_carry: torch.Tensor | None = None
+        self._compiled_objective = None  # built on first use; False after a failed compilation
         # Listed once: walking the module tree for .parameters() twice per minibatch is measurable.
         self._clipped_params = (list(ppo.actor.parameters()), list(ppo.critic.parameters()))
 
@@ -232,7 +237,7 @@ class ImitationTrainer(OnlineTrainer):
         for group, lr in zip(self.ppo.actor_optimizer.param_groups, self._base_lr):
             group["lr"] = lr * frac
 
-    def _ppo_update(self, batch: TensorDictBase) -> dict[str, float]:
+    def _ppo_update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         cfg, ppo = self.config, self.ppo
         self._anneal()
         sums: dict[str, torch.Tensor] = {}
@@ -245,41 +250,76 @@ class ImitationTrainer(OnlineTrainer):
             if cfg.standardize_advantage:
                 adv = flat.get("advantage")
                 flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
-            columns = _tensor_inputs(ppo.loss, flat)
-            joint = self._shares_actor_pass(columns)
-            for index in torch.randperm(flat.batch_size.numel()).split(cfg.minibatch_size):
-                out, reg = self._minibatch_losses(flat, columns, index, joint)
-                for k, v in self._minibatch_step(out, reg).items():
+            for loss, logs in self._epoch_losses(flat):
+                norm = self._gradient_step(loss)
+                if norm is not None:
+                    logs["grad_norm_actor"] = norm
+                for k, v in logs.items():
                     sums[k] = sums[k] + v if k in sums else v
                 count += 1
         # One synchronisation for all the logged scalars, not one per minibatch.
         return {f"ppo/{k}": v.item() / count for k, v in sums.items()}
+
+    def _epoch_losses(self, flat: TensorDictBase):
+        """One epoch's minibatch losses (and logged entries), in a random order over ``flat``.
+
+        On the tensor paths every column is gathered once per epoch, shuffled (and the regulariser's
+        expert minibatches all at once), and minibatches are views of those: two gathers per column
+        per epoch instead of one per minibatch.
+        """
+        ppo_loss = self.ppo.loss
+        order = torch.randperm(flat.batch_size.numel())
+        indices = order.split(self.config.minibatch_size)
+        expert_indices = self._regularizer_indices(len(indices))
+        columns = _tensor_inputs(ppo_loss, flat)
+        if columns is None:
+            for index, expert_index in zip(indices, expert_indices):
+                yield self._total_loss(ppo_loss(flat[index]), self._regularizer_term(expert_index))
+            return
+        agent = zip(*[c[order].split(self.config.minibatch_size) for c in columns])
+        if self.regularizer is None:
+            for inputs in agent:
+                yield self._objective(list(inputs), None, False)
+        elif self._regularizer_columns is None:  # e.g. BCLoss: PPO on tensors, the regulariser on TensorDicts
+            for inputs, expert_index in zip(agent, expert_indices):
+                yield self._total_loss(ppo_loss.forward_tensors(*inputs), self._regularizer_term(expert_index))
+        else:
+            joint = self._shares_actor_pass(columns)
+            for inputs, expert in zip(agent, self._expert_minibatches(expert_indices)):
+                yield self._objective(list(inputs), list(expert), joint)
 
     def _ppo_keys(self, batch: TensorDictBase) -> list:
         # Only what ClipPPOLoss reads: indexing fewer entries per minibatch is cheaper.
         keys = {*self.ppo.loss.in_keys, "advantage", "value_target", "state_value"}
         return [k for k in keys if k in batch.keys(include_nested=True)]
 
-    def _regularizer_index(self) -> torch.Tensor | None:
-        """A random expert minibatch for the regulariser (``None``: the whole set)."""
+    def _regularizer_indices(self, count: int) -> list[torch.Tensor | None]:
+        """``count`` random expert minibatches for the regulariser, drawn at once (``None``: the whole set)."""
+        if self.regularizer is None:
+            return [None] * count
         cfg = self.config
         size = cfg.kl_batch_size if self.method.regularizer == "kl_idm" else cfg.bc_batch_size
         data = self._regularizer_data
         n = data.batch_size.numel()
-        return None if size is None or size >= n else torch.randint(n, (size,), device=data.device)
+        if size is None or size >= n:
+            return [None] * count
+        return list(torch.randint(n, (count, size), device=data.device).unbind(0))
 
-    def _expert_columns(self) -> list[torch.Tensor]:
-        """The regulariser's tensor-path columns on a random expert minibatch."""
-        index = self._regularizer_index()
-        return [c if index is None else c[index] for c in self._regularizer_columns]
+    def _expert_minibatches(self, indices: list[torch.Tensor | None]):
+        """The regulariser's tensor-path columns on each expert minibatch of ``indices``."""
+        columns = self._regularizer_columns
+        if indices[0] is None:
+            return [columns] * len(indices)
+        size = len(indices[0])
+        return zip(*[c[torch.cat(indices)].split(size) for c in columns])
 
-    def _regularizer_term(self) -> dict[str, torch.Tensor] | None:
-        """The regulariser's loss entries on a random expert minibatch (``None`` without one)."""
+    def _regularizer_term(self, index: torch.Tensor | None) -> dict[str, torch.Tensor] | None:
+        """The regulariser's loss entries on the expert minibatch ``index`` (``None`` without a regulariser)."""
         if self.regularizer is None:
             return None
         if self._regularizer_columns is not None:
-            return self.regularizer.loss.forward_tensors(*self._expert_columns())
-        index = self._regularizer_index()
+            columns = self._regularizer_columns
+            return self.regularizer.loss.forward_tensors(*(c if index is None else c[index] for c in columns))
         data = self._regularizer_data
         return self.regularizer.loss(data if index is None else data[index])
 
@@ -293,45 +333,59 @@ class ImitationTrainer(OnlineTrainer):
             and getattr(self.regularizer.loss, "tensor_policy", None) is policy
         )
 
-    def _minibatch_losses(self, flat, columns, index, joint: bool) -> tuple[dict, dict | None]:
-        """PPO's and the regulariser's loss entries on one minibatch.
+    def _objective(self, inputs, expert, joint: bool) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """:meth:`_tensor_objective`, compiled if ``config.compile`` (eager after a failed compilation)."""
+        if self.config.compile and self._compiled_objective is not False:
+            if self._compiled_objective is None:
+                self._compiled_objective = torch.compile(self._tensor_objective)
+            try:
+                return self._compiled_objective(inputs, expert, joint)
+            except Exception as err:  # noqa: BLE001 - a genuine error in the losses re-raises eagerly below
+                warnings.warn(f"torch.compile failed, the minibatch objective runs eagerly: {err}", stacklevel=2)
+                self._compiled_objective = False
+        return self._tensor_objective(inputs, expert, joint)
 
-        With ``joint`` (both run the same actor on tensors: PPO + KL-to-IDM), the agent and expert
-        states go through it in one pass: the same values and gradients (tested) for one forward/backward
+    def _tensor_objective(self, inputs, expert, joint: bool) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The minibatch loss and its logged entries, from tensors only (PPO's and the regulariser's columns).
+
+        With ``joint`` (both run the same actor: PPO + KL-to-IDM), the agent and expert states go
+        through it in one pass: the same values and gradients (tested) for one forward/backward
         chain instead of two, which is most of the KL's cost on a CPU.
         """
         ppo_loss = self.ppo.loss
-        if columns is None:
-            return ppo_loss(flat[index]), self._regularizer_term()
-        inputs = [c[index] for c in columns]
         if not joint:
-            return ppo_loss.forward_tensors(*inputs), self._regularizer_term()
-        expert = self._expert_columns()
-        n = len(index)
+            reg = None if expert is None else self.regularizer.loss.forward_tensors(*expert)
+            return self._total_loss(ppo_loss.forward_tensors(*inputs), reg)
+        n = inputs[0].shape[0]
         loc, scale = ppo_loss.policy_params(torch.cat([inputs[0], expert[0]]))
         out = ppo_loss.forward_tensors(*inputs, policy_params=(loc[:n], scale[:n]))
         reg = self.regularizer.loss.forward_tensors(*expert, policy_params=(loc[n:], scale[n:]))
-        return out, reg
+        return self._total_loss(out, reg)
 
-    def _minibatch_step(self, out, reg=None) -> dict[str, torch.Tensor]:
-        """One gradient step on PPO's loss entries ``out`` plus the regulariser's ``reg``; detached logs."""
-        ppo, cfg = self.ppo, self.config
+    def _total_loss(self, out, reg=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """PPO's loss entries ``out`` plus the regulariser's ``reg``, summed; and the detached scalars."""
         loss = sum(v for k, v in out.items() if k.startswith("loss_"))
         logs = {k: v.detach() for k, v in out.items() if v.numel() == 1}
         if reg is not None:
             term = reg[self.regularizer.loss_key]
             if self.method.regularizer == "bc":
-                term = cfg.bc_coef * term
+                term = self.config.bc_coef * term
             loss = loss + term
             logs.update({k: v.detach() for k, v in reg.items() if v.numel() == 1})
+        return loss, logs
+
+    def _gradient_step(self, loss: torch.Tensor) -> torch.Tensor | None:
+        """One step of both PPO optimisers on ``loss``; the actor's gradient norm before clipping, if clipped."""
+        ppo, cfg = self.ppo, self.config
         ppo.actor_optimizer.zero_grad(set_to_none=True)
         ppo.critic_optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        norm = None
         if cfg.max_grad_norm is not None:
-            logs["grad_norm_actor"] = clip_grad_norms(self._clipped_params, cfg.max_grad_norm)[0]
+            norm = clip_grad_norms(self._clipped_params, cfg.max_grad_norm)[0]
         ppo.actor_optimizer.step()
         ppo.critic_optimizer.step()
-        return logs
+        return norm
 
     # ------------------------------------------------------------------ discriminator
     def _discriminator_update(self, agent_batch: TensorDictBase) -> dict[str, float]:
