@@ -95,6 +95,8 @@ def run(cfg: DictConfig) -> dict:
     torch.set_num_threads(cfg.num_threads)
     if cfg.speedups:
         speedups.enable()
+    if cfg.compile:
+        torch._dynamo.reset()  # each run of a multirun sweep starts with its own compile cache and limits
     out = output_directory(cfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))

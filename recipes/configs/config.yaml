@@ -26,7 +26,8 @@ num_threads: 1         # torch intra-op threads (small MLPs: 1 is fastest, and r
 collector:
   total_frames: 1_000_000     # env interactions, all envs together
   frames_per_batch: 2048      # rollout length (paper)
-  num_envs: 16                # envs stepped together; 16 collects ~30% faster than 8 here (benchmarks/)
+  num_envs: 32                # envs stepped together (64 steps each per rollout): collection is ~10% faster
+                              # than 16, ~40% faster than 8, and learning matched 16 in 5 seeds (benchmarks/)
 
 policy:
   num_cells: [128, 128]       # (paper: {[128,128], [256,256]})
