@@ -5,7 +5,7 @@
 All four are measured in ONE run on the same machine, at the paper's PPO settings (2048 frames per
 batch, 10 epochs x 32 minibatches of 64), so their ratios are comparable even on a shared machine.
 PPO and MAAD-AIL go through the recipe wiring (recipes/train.py's ``build_trainer``), evaluation off,
-at the recipes' defaults (``compile=true``), and again with ``compile=false`` for comparison.
+at the recipes' defaults, and for comparison without compilation, with a KL batch of 64 and with 16 envs.
 """
 from __future__ import annotations
 
@@ -115,10 +115,16 @@ def ensure_demos(path: Path | None, tmp: Path) -> Path:
     return demos.save(tmp / "random_hopper.npz")
 
 
-# The settings timed in every round: the recipes' defaults, then the same without torch.compile.
-EAGER_TOO = (
-    ("ppo", "ppo", ()), ("ail", "maad-ail", ()),
-    ("ppo_eager", "ppo", ("compile=false",)), ("ail_eager", "maad-ail", ("compile=false",)),
+# The trainer settings timed in every round: key, label, method, extra overrides. First the recipes'
+# defaults, then variants that show what compilation, the KL batch and the env count each change.
+SETTINGS = (
+    ("ppo", "ppo (end to end)", "ppo", ()),
+    ("ail", "maad-ail (end to end)", "maad-ail", ()),
+    ("ppo_eager", "ppo, compile=false", "ppo", ("compile=false",)),
+    ("ail_eager", "maad-ail, compile=false", "maad-ail", ("compile=false",)),
+    ("ail_kl64", "maad-ail, regularizer.batch_size=64", "maad-ail", ("regularizer.batch_size=64",)),
+    ("ppo_16", "ppo, collector.num_envs=16", "ppo", ("collector.num_envs=16",)),
+    ("ail_16", "maad-ail, collector.num_envs=16", "maad-ail", ("collector.num_envs=16",)),
 )
 
 
@@ -139,8 +145,8 @@ def main(argv=None) -> str:
         args.num_envs = _cfg("maad-ail", Path("demos.npz"), Path("."), 1).collector.num_envs
     extra = [f"collector.num_envs={args.num_envs}", *args.override]
     load_start = os.getloadavg()
-    runs: dict[str, list[float]] = {k: [] for k in ("raw", "collect", "ppo", "ail", "ppo_eager", "ail_eager")}
-    timings: dict[str, list[dict]] = {k: [] for k in ("ppo", "ail", "ppo_eager", "ail_eager")}
+    runs: dict[str, list[float]] = {k: [] for k in ("raw", "collect", *(s[0] for s in SETTINGS))}
+    timings: dict[str, list[dict]] = {s[0]: [] for s in SETTINGS}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         demos = ensure_demos(ROOT / "demos" / f"{ENV}.npz", tmp)
@@ -148,14 +154,20 @@ def main(argv=None) -> str:
         for r in range(args.rounds):
             runs["raw"].append(raw_gym_fps(ENV, 20_000))
             runs["collect"].append(collection_fps(_cfg("ppo", demos, tmp / f"c{r}", args.iterations, extra), args.iterations))
-            for key, method, more in EAGER_TOO:
+            for key, _, method, more in SETTINGS:
                 fps, seconds = trainer_fps(_cfg(method, demos, tmp / f"{key}{r}", args.iterations, [*extra, *more]))
                 runs[key].append(fps)
                 timings[key].append(seconds)
     cfg = _cfg("maad-ail", demos, Path("."), args.iterations, extra)
     raw, collect, ppo, ail = (_median(runs[k]) for k in ("raw", "collect", "ppo", "ail"))
     extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo"], runs["ail"])]
-    eager_extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo_eager"], runs["ail_eager"])]
+
+    def extras_of(ppo_key, ail_key):
+        return _median([p_ / a_ - 1 for p_, a_ in zip(runs[ppo_key], runs[ail_key])])
+
+    def speedup(slow_key, fast_key):
+        return _median([f_ / s_ for s_, f_ in zip(runs[slow_key], runs[fast_key])])
+
     ratios = [a_ / r_ for a_, r_ in zip(runs["ail"], runs["raw"])]
     ppo_t, ail_t = ({k: _median([t[k] for t in timings[m]]) for k in timings[m][0]} for m in ("ppo", "ail"))
     ppo_total = ppo_t["time/ppo"] + ppo_t["time/collect"]
@@ -184,10 +196,7 @@ def main(argv=None) -> str:
             for name, k, v in (
                 ("raw gymnasium step, random actions", "raw", raw),
                 ("TorchRL collection alone", "collect", collect),
-                ("ppo (end to end)", "ppo", ppo),
-                ("maad-ail (end to end)", "ail", ail),
-                ("ppo, compile=false", "ppo_eager", _median(runs["ppo_eager"])),
-                ("maad-ail, compile=false", "ail_eager", _median(runs["ail_eager"])),
+                *((label, key, _median(runs[key])) for key, label, _, _ in SETTINGS),
             )
         ),
         "",
@@ -199,9 +208,12 @@ def main(argv=None) -> str:
         f"(IDM {ail_t.get('time/idm', 0):.2f} s + reward {ail_t.get('time/reward', 0):.2f} s + discriminator "
         f"{ail_t.get('time/discriminator', 0):.2f} s + KL inside PPO {ail_t['time/ppo'] - ppo_t['time/ppo']:.2f} s, "
         f"over ppo's {ppo_total:.2f} s per iteration)",
-        f"with compile=false: extras {_median(eager_extras):+.1%}; compile=true is "
-        f"{_median([c / e for e, c in zip(runs['ail_eager'], runs['ail'])]):.2f}x as fast for maad-ail, "
-        f"{_median([c / e for e, c in zip(runs['ppo_eager'], runs['ppo'])]):.2f}x for ppo (medians of the per-round ratios)",
+        "variants (medians of the per-round ratios): "
+        f"compile=true is {speedup('ail_eager', 'ail'):.2f}x as fast as compile=false for maad-ail and "
+        f"{speedup('ppo_eager', 'ppo'):.2f}x for ppo (extras with compile=false: {extras_of('ppo_eager', 'ail_eager'):+.1%}); "
+        f"32 envs are {speedup('ail_16', 'ail'):.2f}x as fast as 16 for maad-ail, {speedup('ppo_16', 'ppo'):.2f}x for ppo; "
+        f"extras with regularizer.batch_size=64: {extras_of('ppo', 'ail_kl64'):+.1%} end to end, "
+        f"maad-ail at {_median([a_ / r_ for a_, r_ in zip(runs['ail_kl64'], runs['raw'])]):.3f}x raw",
         "maad-ail / raw per round: " + ", ".join(f"{x:.3f}" for x in ratios),
         "seconds per 2048-frame iteration: "
         + "; ".join(f"ppo {k[5:]} {v:.2f}" for k, v in ppo_t.items() if k != "time/fps")
