@@ -301,57 +301,6 @@ def test_non_functional_clip_ppo_loss_matches_the_functional_one():
         torch.testing.assert_close(a, b)
 
 
-def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path, hopper_demos, monkeypatch):
-    """The trainer's tensor-level minibatches (LeanClipPPOLoss + KL tensor path, one joint actor
-    pass) change nothing."""
-    import copy
-
-    import train
-
-    from torchrl_maad.trainers.imitation import _tensor_inputs
-
-    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY])
-    trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
-    try:
-        batch = next(iter(trainer.collector))
-        trainer.normalizer.update(batch.get("observation"))
-        reg = trainer.regularizer
-        reg.idm_trainer.extend(batch)
-        reg.idm_trainer.train()
-        trainer._regularizer_data = reg.prepare(reg.expert_data)
-        with torch.no_grad():
-            batch = trainer.reward(batch)
-        ppo = trainer.ppo
-        parts = (ppo.actor, ppo.critic, ppo.actor_optimizer, ppo.critic_optimizer)
-        start = copy.deepcopy([part.state_dict() for part in parts])
-        results = []
-        for tensor_path in (True, False):
-            for part, state in zip(parts, copy.deepcopy(start)):
-                part.load_state_dict(state)
-            trainer.ppo.loss.lean_unsupported = None if tensor_path else "forced off"
-            trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data) if tensor_path else None
-            assert (trainer._regularizer_columns is not None) == tensor_path
-            torch.manual_seed(3)
-            rows = []
-            with monkeypatch.context() as m:
-                policy_params = trainer.ppo.loss.policy_params
-                m.setattr(trainer.ppo.loss, "policy_params", lambda obs: rows.append(len(obs)) or policy_params(obs))
-                logs = trainer._ppo_update(batch.clone())
-            # The tensor path runs agent and expert states through the actor in one pass.
-            assert (min(rows, default=0) > cfg.ppo.minibatch_size) == tensor_path
-            params = [p.detach().clone() for p in [*trainer.ppo.actor.parameters(), *trainer.ppo.critic.parameters()]]
-            results.append((logs, params))
-        (fast_logs, fast), (slow_logs, slow) = results
-        assert set(fast_logs) == set(slow_logs)
-        for key in slow_logs:
-            assert fast_logs[key] == pytest.approx(slow_logs[key], rel=1e-4, abs=1e-6), key
-        for a, b in zip(fast, slow):
-            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
-    finally:
-        for close in closers:
-            close()
-
-
 def _trainer_before_ppo(cfg, tmp_path):
     """A maad-ail trainer after one iteration's IDM and reward phases, and the batch PPO will see."""
     import train
@@ -383,13 +332,43 @@ def _ppo_update_from(trainer, batch, start, seed=3):
     return logs, [p.detach().clone() for p in [*ppo.actor.parameters(), *ppo.critic.parameters()]]
 
 
-def _assert_same_update(a, b):
+def _assert_same_update(a, b, atol=1e-5):
     (logs_a, params_a), (logs_b, params_b) = a, b
     assert set(logs_a) == set(logs_b)
     for key in logs_b:
-        assert logs_a[key] == pytest.approx(logs_b[key], rel=1e-4, abs=1e-5), key
+        assert logs_a[key] == pytest.approx(logs_b[key], rel=1e-4, abs=atol), key
     for x, y in zip(params_a, params_b):
-        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=atol)
+
+
+def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path, hopper_demos, monkeypatch):
+    """The trainer's tensor-level minibatches (LeanClipPPOLoss + KL tensor path, one joint actor
+    pass) change nothing."""
+    import copy
+
+    from torchrl_maad.trainers.imitation import _tensor_inputs
+
+    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY])
+    trainer, batch, closers = _trainer_before_ppo(cfg, tmp_path)
+    try:
+        ppo, reg = trainer.ppo, trainer.regularizer
+        start = copy.deepcopy([p.state_dict() for p in (ppo.actor, ppo.critic, ppo.actor_optimizer, ppo.critic_optimizer)])
+        results = []
+        for tensor_path in (True, False):
+            ppo.loss.lean_unsupported = None if tensor_path else "forced off"
+            trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data) if tensor_path else None
+            assert (trainer._regularizer_columns is not None) == tensor_path
+            rows = []
+            with monkeypatch.context() as m:
+                policy_params = ppo.loss.policy_params
+                m.setattr(ppo.loss, "policy_params", lambda obs: rows.append(len(obs)) or policy_params(obs))
+                results.append(_ppo_update_from(trainer, batch, start))
+            # The tensor path runs agent and expert states through the actor in one pass.
+            assert (min(rows, default=0) > cfg.ppo.minibatch_size) == tensor_path
+        _assert_same_update(*results, atol=1e-6)
+    finally:
+        for close in closers:
+            close()
 
 
 def test_compiled_objective_gives_the_eager_update(tmp_path, hopper_demos, recwarn):
