@@ -96,7 +96,7 @@ def run(cfg: DictConfig) -> dict:
     if cfg.speedups:
         speedups.enable()
     if cfg.compile:
-        torch._dynamo.reset()  # each run of a multirun sweep starts with its own compile cache and limits
+        torch.compiler.reset()  # each run of a multirun sweep starts with its own compile cache and limits
     out = output_directory(cfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))

@@ -391,6 +391,13 @@ def test_compiled_objective_gives_the_eager_update(tmp_path, hopper_demos, recwa
             close()
 
 
+def test_maad_ail_runs_end_to_end_compiled(tmp_path, hopper_demos, recwarn):
+    """The recipes' default ``compile=true`` through ``train.run`` (the rest of the suite runs eagerly)."""
+    final = run_recipe("maad-ail", tmp_path, hopper_demos, extra=["compile=true"])
+    assert final["frames"] >= 256 and torch.isfinite(torch.tensor(final["final/return_mean_action"]))
+    assert not [w for w in recwarn if "torch.compile failed" in str(w.message)]
+
+
 def test_a_failed_compilation_falls_back_to_eager_with_a_warning(tmp_path, hopper_demos, monkeypatch):
     import copy
 

@@ -237,7 +237,7 @@ class ImitationTrainer(OnlineTrainer):
         for group, lr in zip(self.ppo.actor_optimizer.param_groups, self._base_lr):
             group["lr"] = lr * frac
 
-    def _ppo_update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+    def _ppo_update(self, batch: TensorDictBase) -> dict[str, float]:
         cfg, ppo = self.config, self.ppo
         self._anneal()
         sums: dict[str, torch.Tensor] = {}
