@@ -2,7 +2,7 @@
 
     python benchmarks/throughput.py [--iterations 5] [--rounds 3] [--num-envs N] [--override KEY=VALUE]
 
-All four are measured in ONE run on the same machine, at the paper's PPO settings (2048 frames per
+All settings are measured in ONE run on the same machine, at the paper's PPO settings (2048 frames per
 batch, 10 epochs x 32 minibatches of 64), so their ratios are comparable even on a shared machine.
 PPO and MAAD-AIL go through the recipe wiring (recipes/train.py's ``build_trainer``), evaluation off,
 at the recipes' defaults, and for comparison without compilation, with a KL batch of 64 and with 16 envs.
