@@ -528,3 +528,14 @@ def test_init_policy_starts_from_an_exported_expert(tmp_path, hopper_demos):
         builders.init_policy(other_env, cheetah_actor, cheetah_norm)
     with pytest.raises(ValueError, match="method=sac"):
         train.build_trainer(compose_cfg(["method=sac", "env=hopper", f"init_policy={exported}"]), tmp_path)
+
+
+@pytest.mark.parametrize(
+    "method, num_envs",
+    [("maad-ail", 32), ("gaifo", 32), ("gail-bc", 32), ("maad-tm", 16), ("tmo", 16), ("maad-ot", 16), ("oto", 16),
+     ("ppo", 8)],
+)
+@pytest.mark.parametrize("env", ["hopper", "walker-walk"])
+def test_default_env_counts(method, num_envs, env):
+    """32 envs (benchmarks/learning_check_5seeds.md), 16 for whole-episode rewards, 8 for the experts."""
+    assert compose_cfg([f"method={method}", f"env={env}"]).collector.num_envs == num_envs
