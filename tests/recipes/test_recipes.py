@@ -302,21 +302,23 @@ def test_non_functional_clip_ppo_loss_matches_the_functional_one():
 
 
 def _trainer_before_ppo(cfg, tmp_path):
-    """A maad-ail trainer after one iteration's IDM and reward phases, and the batch PPO will see."""
+    """A trainer after one iteration's IDM and reward phases (if any), and the batch PPO will see."""
     import train
+
+    from torchrl_maad.trainers.imitation import _tensor_inputs
 
     trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
     batch = next(iter(trainer.collector))
     trainer.normalizer.update(batch.get("observation"))
     reg = trainer.regularizer
-    reg.idm_trainer.extend(batch)
-    reg.idm_trainer.train()
-    from torchrl_maad.trainers.imitation import _tensor_inputs
-
-    trainer._regularizer_data = reg.prepare(reg.expert_data)
-    trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data)
-    with torch.no_grad():
-        batch = trainer.reward(batch)
+    if reg is not None:
+        reg.idm_trainer.extend(batch)
+        reg.idm_trainer.train()
+        trainer._regularizer_data = reg.prepare(reg.expert_data)
+        trainer._regularizer_columns = _tensor_inputs(reg.loss, trainer._regularizer_data)
+    if trainer.reward is not None:
+        with torch.no_grad():
+            batch = trainer.reward(batch)
     return trainer, batch, closers
 
 
@@ -371,11 +373,12 @@ def test_tensor_paths_give_the_same_ppo_update_as_the_tensordict_paths(tmp_path,
             close()
 
 
-def test_compiled_objective_gives_the_eager_update(tmp_path, hopper_demos, recwarn):
-    """``compile=true`` (the recipes' default) runs PPO + KL through torch.compile: same update."""
+@pytest.mark.parametrize("method", ["maad-ail", "ppo"])
+def test_compiled_objective_gives_the_eager_update(method, tmp_path, hopper_demos, recwarn):
+    """``compile=true`` (the recipes' default) runs PPO (+ KL) through torch.compile: same update."""
     import copy
 
-    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY,
+    cfg = compose_cfg([f"method={method}", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY,
                        "ppo.epochs=2", "compile=true"])
     trainer, batch, closers = _trainer_before_ppo(cfg, tmp_path)
     try:
