@@ -10,10 +10,12 @@ Examples::
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
@@ -110,7 +112,8 @@ def run(cfg: DictConfig) -> dict:
             trainer.load_state_dict(ckpt.load(builders.resolve_path(cfg.resume), map_location=cfg.device))
             print(f"resumed {method.name} at {trainer.frames} frames from {cfg.resume}")
         try:
-            trainer.train()
+            with stop_cleanly_on_signals(trainer):
+                trainer.train()
         finally:
             for close in closers:
                 close()
@@ -124,24 +127,41 @@ def run(cfg: DictConfig) -> dict:
     return final
 
 
-def stop_cleanly_on_signals() -> None:
-    """``kill`` (SIGTERM) and SIGINT act like Ctrl-C: the trainer writes its checkpoint, then exits.
+@contextlib.contextmanager
+def stop_cleanly_on_signals(trainer=None):
+    """While active, ``kill`` (SIGTERM) and SIGINT stop the run with a checkpoint written, like Ctrl-C.
 
     A non-interactive shell starts background jobs (``nohup ... &``) with SIGINT ignored, and
-    SIGTERM would end the process without a word; both now leave a resumable run behind.
+    SIGTERM would end the process without a word; both now leave a resumable run behind. With a
+    ``trainer``, the first signal asks it to stop after its current iteration
+    (:meth:`~torchrl_maad.trainers.OnlineTrainer.request_stop`), so no library code is interrupted
+    halfway; a second signal interrupts at once. The previous handlers come back on exit. Outside
+    the main thread (where Python cannot install handlers) it does nothing.
     """
 
     def interrupt(signum, _frame):
-        raise KeyboardInterrupt(f"stopped by signal {signal.Signals(signum).name}")
+        reason = f"stopped by signal {signal.Signals(signum).name}"
+        if trainer is not None and not trainer.stop_requested:
+            print(f"{reason}: stopping after this iteration (send it again to stop now)", file=sys.stderr, flush=True)
+            trainer.request_stop(reason)
+            return
+        raise KeyboardInterrupt(reason)
 
-    signal.signal(signal.SIGTERM, interrupt)
-    signal.signal(signal.SIGINT, interrupt)
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {signum: signal.signal(signum, interrupt) for signum in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 @hydra.main(config_path="configs", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
-    stop_cleanly_on_signals()
-    final = run(cfg)
+    with stop_cleanly_on_signals():  # building a run, or an offline one: interrupted at once
+        final = run(cfg)
     return final.get("final/normalized_return")
 
 

@@ -473,6 +473,41 @@ def test_a_signal_leaves_a_checkpoint(signum, tmp_path, hopper_demos):
     assert ckpt.load(run_dir / "checkpoint.pt")["frames"] >= 128
 
 
+def test_request_stop_stops_after_the_iteration_with_a_checkpoint(tmp_path, hopper_demos, monkeypatch):
+    """What the recipes' signal handler calls: the run ends between iterations, its state saved."""
+    import train
+
+    from torchrl_maad.trainers import checkpoint as ckpt
+
+    cfg = compose_cfg(["method=maad-ail", "env=hopper", f"demos={hopper_demos}", f"output_dir={tmp_path}", *TINY,
+                       "collector.total_frames=100_000", "checkpoint.every_frames=100_000_000"])
+    trainer, closers = train.build_trainer(cfg, tmp_path, evaluate=False)
+    iteration = trainer._iteration
+
+    def iterate_then_ask_to_stop(batch):
+        logs = iteration(batch)
+        trainer.request_stop("stopped by test")  # as a signal landing mid-iteration would
+        return logs
+
+    monkeypatch.setattr(trainer, "_iteration", iterate_then_ask_to_stop)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="stopped by test"):
+            trainer.train()
+    finally:
+        for close in closers:
+            close()
+    assert trainer.iteration == 1 and trainer.stop_requested
+    assert ckpt.load(tmp_path / "checkpoint.pt")["frames"] == cfg.collector.frames_per_batch
+
+
+def test_a_run_puts_the_signal_handlers_back(tmp_path, hopper_demos):
+    import signal
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    run_recipe("ppo", tmp_path, hopper_demos)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
 def test_env_kwargs_reach_every_env_and_must_match_the_demos(tmp_path, hopper_demos):
     import builders
 

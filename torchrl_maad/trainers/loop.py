@@ -49,7 +49,7 @@ class OnlineTrainer:
     Evaluation runs every ``eval_every_frames`` with the mean action and with sampled actions,
     writes ``eval.csv`` and ``learning_curve.png``, keeps ``best.pt`` (the best mean-action
     return: returns can fall late in training) and, at the end, ``final.json``. A crash or Ctrl-C
-    leaves a resumable ``checkpoint.pt`` behind.
+    leaves a resumable ``checkpoint.pt`` behind; :meth:`request_stop` stops between iterations.
     """
 
     #: (log key, bar label, format) shown in the progress bar.
@@ -74,6 +74,21 @@ class OnlineTrainer:
         self.history = History()
         self._next_eval = config.eval_every_frames
         self._next_checkpoint = config.checkpoint_every_frames
+        self._stop_reason: str | None = None
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Stop at the end of the current iteration: write the checkpoint, then raise ``KeyboardInterrupt(reason)``.
+
+        Safe to call from a signal handler. Unlike an exception raised wherever the signal lands
+        (possibly inside TorchRL or tensordict code that cannot unwind from it), the run stops
+        between iterations, with its state complete.
+        """
+        self._stop_reason = reason
+
+    @property
+    def stop_requested(self) -> bool:
+        """Whether :meth:`request_stop` was called."""
+        return self._stop_reason is not None
 
     @property
     def policy(self) -> nn.Module:
@@ -106,7 +121,8 @@ class OnlineTrainer:
                 self.elapsed = start_elapsed + time.perf_counter() - start
                 fps = (self.frames - start_frames) / max(time.perf_counter() - start, 1e-9)
                 logs["time/fps"] = fps
-                self._maybe_evaluate(logs)
+                if not self.stop_requested:  # evaluations can be long: a stop skips this one
+                    self._maybe_evaluate(logs)
                 self._log(logs)
                 bar.update(batch.batch_size.numel())
                 bar.set_postfix(self._postfix(logs, fps), refresh=False)
@@ -114,6 +130,8 @@ class OnlineTrainer:
                     self.save_checkpoint()
                     while self._next_checkpoint <= self.frames:
                         self._next_checkpoint += cfg.checkpoint_every_frames
+                if self.stop_requested:
+                    raise KeyboardInterrupt(self._stop_reason)  # the handler below writes the checkpoint
                 if self.frames >= cfg.total_frames:
                     break
                 collect_start = time.perf_counter()
