@@ -160,8 +160,14 @@ def stop_cleanly_on_signals(trainer=None):
 
 @hydra.main(config_path="configs", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
-    with stop_cleanly_on_signals():  # building a run, or an offline one: interrupted at once
-        final = run(cfg)
+    try:
+        with stop_cleanly_on_signals():  # building a run, or an offline one: interrupted at once
+            final = run(cfg)
+    except KeyboardInterrupt as err:  # the trainer has written its checkpoint on the way out
+        out = output_directory(cfg)
+        hint = f"; continue with resume={out}" if (out / "checkpoint.pt").exists() else ""
+        print(f"{err or 'interrupted'}{hint}", file=sys.stderr)
+        sys.exit(130)
     return final.get("final/normalized_return")
 
 

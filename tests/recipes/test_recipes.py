@@ -468,8 +468,8 @@ def test_a_signal_leaves_a_checkpoint(signum, tmp_path, hopper_demos):
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
-    assert proc.returncode != 0
-    assert f"stopped by signal {signum}" in err.decode()
+    assert proc.returncode == 130
+    assert f"stopped by signal {signum}; continue with resume={run_dir}" in err.decode()
     assert ckpt.load(run_dir / "checkpoint.pt")["frames"] >= 128
 
 
