@@ -160,15 +160,19 @@ def main(argv=None) -> str:
                 timings[key].append(seconds)
     cfg = _cfg("maad-ail", demos, Path("."), args.iterations, extra)
     raw, collect, ppo, ail = (_median(runs[k]) for k in ("raw", "collect", "ppo", "ail"))
-    extras = [p_ / a_ - 1 for p_, a_ in zip(runs["ppo"], runs["ail"])]
 
-    def extras_of(ppo_key, ail_key):
-        return _median([p_ / a_ - 1 for p_, a_ in zip(runs[ppo_key], runs[ail_key])])
+    def ratio_per_round(num_key, den_key):
+        """Frames/s of ``num_key`` over ``den_key``, round by round (both measured in the same round)."""
+        return [n / d for n, d in zip(runs[num_key], runs[den_key])]
+
+    def extras_of(ppo_key, ail_key):  # time per frame added on top of ppo: fps ratio minus one
+        return _median([r - 1 for r in ratio_per_round(ppo_key, ail_key)])
 
     def speedup(slow_key, fast_key):
-        return _median([f_ / s_ for s_, f_ in zip(runs[slow_key], runs[fast_key])])
+        return _median(ratio_per_round(fast_key, slow_key))
 
-    ratios = [a_ / r_ for a_, r_ in zip(runs["ail"], runs["raw"])]
+    extras = [r - 1 for r in ratio_per_round("ppo", "ail")]
+    ratios = ratio_per_round("ail", "raw")
     ppo_t, ail_t = ({k: _median([t[k] for t in timings[m]]) for k in timings[m][0]} for m in ("ppo", "ail"))
     ppo_total = ppo_t["time/ppo"] + ppo_t["time/collect"]
     added = sum(ail_t.get(k, 0.0) for k in ("time/idm", "time/reward", "time/discriminator"))
@@ -211,9 +215,10 @@ def main(argv=None) -> str:
         "variants (medians of the per-round ratios): "
         f"compile=true is {speedup('ail_eager', 'ail'):.2f}x as fast as compile=false for maad-ail and "
         f"{speedup('ppo_eager', 'ppo'):.2f}x for ppo (extras with compile=false: {extras_of('ppo_eager', 'ail_eager'):+.1%}); "
-        f"32 envs are {speedup('ail_16', 'ail'):.2f}x as fast as 16 for maad-ail, {speedup('ppo_16', 'ppo'):.2f}x for ppo; "
+        f"{args.num_envs} envs are {speedup('ail_16', 'ail'):.2f}x as fast as 16 for maad-ail, "
+        f"{speedup('ppo_16', 'ppo'):.2f}x for ppo; "
         f"extras with regularizer.batch_size=64: {extras_of('ppo', 'ail_kl64'):+.1%} end to end, "
-        f"maad-ail at {_median([a_ / r_ for a_, r_ in zip(runs['ail_kl64'], runs['raw'])]):.3f}x raw",
+        f"maad-ail at {_median(ratio_per_round('ail_kl64', 'raw')):.3f}x raw",
         "maad-ail / raw per round: " + ", ".join(f"{x:.3f}" for x in ratios),
         "seconds per 2048-frame iteration: "
         + "; ".join(f"ppo {k[5:]} {v:.2f}" for k, v in ppo_t.items() if k != "time/fps")
